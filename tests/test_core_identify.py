@@ -127,10 +127,15 @@ def test_robust_loss_resists_outliers() -> None:
     dirty = Observations(cal.pose, cal.q, cal.marker, bad)
     fresh = truth.observe(200, seed=11)
     robust = calibrate(chain, dirty, options=IdentifyOptions(loss="soft_l1", default_sigma=sigma))
-    plain = calibrate(chain, dirty, options=IdentifyOptions(default_sigma=sigma))
+    # Plain least squares that keeps every pose is pulled off; the default (plain loss, outlier poses
+    # flagged and the fit repeated without them) is not.
+    plain = calibrate(chain, dirty, options=IdentifyOptions(default_sigma=sigma, refit_without_outliers=False))
+    default = calibrate(chain, dirty, options=IdentifyOptions(default_sigma=sigma))
     err = lambda r: float(np.sqrt(np.mean(np.sum((r.predict(fresh) - truth.true_positions(fresh)) ** 2, 1))))  # noqa: E731
     assert err(robust) < 0.3 * err(plain)
+    assert err(default) < 0.3 * err(plain)
     assert set(np.flatnonzero(robust.outliers)) >= set(idx)
+    assert set(np.flatnonzero(default.outliers)) == set(idx)
 
 
 def test_too_few_poses_is_refused() -> None:

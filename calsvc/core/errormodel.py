@@ -121,6 +121,25 @@ class ErrorModel:
             out.append("length" if is_len else "angle")
         return out
 
+    def prior_groups(self) -> list[str]:
+        """The prior group of each parameter (:mod:`calsvc.core.priors`)."""
+        kinds = self.kinds()
+        prismatic = {j.name for j in self.chain.joints if j.kind == "prismatic"}
+        out = []
+        for n, kind in zip(self.names, kinds, strict=True):
+            head, leaf = n.rsplit(".", 1)
+            if n.startswith("base."):
+                out.append("base-lengths" if kind == "length" else "base-angles")
+            elif n.startswith("marker."):
+                out.append("marker-lengths" if kind == "length" else "marker-angles")
+            elif leaf == "q0":
+                out.append("prismatic-offsets" if head in prismatic else "joint-offsets")
+            elif kind in ("length", "angle"):
+                out.append("lengths" if kind == "length" else "angles")
+            else:
+                out.append(kind)
+        return out
+
     # --- unpacking ----------------------------------------------------------------------------
     def joint_twist(self, x: Array, j: int) -> tuple[Array, float]:
         start = 6 + 6 * j

@@ -1,11 +1,21 @@
 """Which parameters the data can identify: pivoted QR of the column-scaled regressor.
 
-Columns are scaled to unit norm (so metres and radians mix sanely), then a QR factorisation with
-column pivoting orders them by how much new information each adds. The numerical rank is where
-the diagonal of R drops below ``tol`` times its first entry; the columns before it are kept, the
-rest dropped, and each dropped column is expressed as a combination of the kept ones (what
-absorbed it). Exact ties (e.g. ``joint1.q0`` and ``base.rz``) go to the earlier parameter, so base
-and joint parameters are preferred over marker parameters in the report.
+Columns are scaled to unit norm (so metres and radians mix sanely), then taken one by one in the
+*gauge order* below: a column is kept when it adds a direction the kept ones do not span (its
+component orthogonal to them is at least ``tol``), else dropped and expressed as a combination of
+the kept ones (what absorbed it). Where directions are exchangeable the order decides which
+parameter carries them, so the choice has a physical meaning:
+
+1. the instrument -> base transform (``base.*``): the base absorbs the first joint's placement
+   and the rotation about the first axis (``joint1.q0``);
+2. the markers (``marker.*``): a point marker's position around the last axis carries what would
+   otherwise be the last joint's offset, its position along the axis the last placement's shift;
+3. the joints from the base to the tip, each as ``t*, r*, q0``: among exchangeable joint
+   parameters (e.g. shifts along parallel axes) the one nearer the base is kept;
+4. anything a richer model adds (e.g. compliance).
+
+The joint parameters left out stay at their nominal values: a calibrated URDF stays usable with
+another tool and another instrument.
 """
 
 from __future__ import annotations
@@ -13,7 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from calsvc.core.se3 import Array
 
@@ -32,6 +41,7 @@ class Identifiability:
     dropped: list[Dropped]
     condition: float
     diagonal: Array
+    """Per candidate, the norm of its unit column orthogonal to the kept ones before it."""
 
     @property
     def kept_names(self) -> list[str]:
@@ -48,6 +58,18 @@ def column_scale(jac: Array) -> Array:
     return result
 
 
+def gauge_rank(name: str) -> int:
+    """Position of a parameter's class in the gauge order (module docstring)."""
+    if name.startswith("base."):
+        return 0
+    if name.startswith("marker."):
+        return 1
+    leaf = name.rsplit(".", 1)[-1]
+    if leaf.startswith(("t", "r")) or leaf == "q0":
+        return 2
+    return 3
+
+
 def analyse(
     jac: Array, names: list[str], tol: float = 1e-6, candidates: list[int] | None = None
 ) -> Identifiability:
@@ -57,22 +79,30 @@ def analyse(
     norms = np.linalg.norm(sub, axis=0)
     zero = norms <= 1e-12 * max(float(norms.max(initial=0.0)), 1e-300)
     scaled = sub / np.where(norms > 0, norms, 1.0)
-    # A tiny priority bias breaks exact ties in favour of earlier columns.
-    bias = 1.0 + 1e-7 * (len(cand) - np.arange(len(cand))) / max(len(cand), 1)
-    scaled = scaled * bias
     scaled[:, zero] = 0.0
-    if scaled.shape[0] > 2 * scaled.shape[1]:
-        # Column pivoting sees only column norms after orthogonal updates: the small R factor of
-        # an unpivoted QR has the same ones, and is much cheaper to pivot than the tall matrix.
+    if scaled.shape[0] > scaled.shape[1]:
+        # Inner products are all the greedy step needs: the small R factor of a QR has the same ones.
         scaled = np.asarray(np.linalg.qr(scaled, mode="r"), dtype=float)
-    _, r, perm = scipy.linalg.qr(scaled, mode="economic", pivoting=True)
-    diag = np.abs(np.diag(r))
-    rank = int(np.sum(diag > tol * diag[0])) if diag.size and diag[0] > 0 else 0
-    kept_local = sorted(int(i) for i in perm[:rank])
+    order = sorted(range(len(cand)), key=lambda i: gauge_rank(names[cand[i]]))  # stable: chain order kept
+    basis_q = np.zeros((scaled.shape[0], 0))
+    kept_local: list[int] = []
+    residual_norm = np.zeros(len(cand))
+    for i in order:
+        if zero[i]:
+            continue
+        v = scaled[:, i]
+        for _ in range(2):  # Gram-Schmidt, twice for stability
+            v = v - basis_q @ (basis_q.T @ v)
+        residual_norm[i] = float(np.linalg.norm(v))
+        if residual_norm[i] > tol:
+            basis_q = np.column_stack([basis_q, v / residual_norm[i]])
+            kept_local.append(i)
+    kept_local.sort()
+    rank = len(kept_local)
     kept = [cand[i] for i in kept_local]
     dropped: list[Dropped] = []
     basis = scaled[:, kept_local]
-    rest = sorted(int(i) for i in perm[rank:])
+    rest = [i for i in range(len(cand)) if i not in set(kept_local)]
     coefs = np.linalg.lstsq(basis, scaled[:, rest], rcond=None)[0] if rest and rank else np.zeros((rank, len(rest)))
     for col, i in enumerate(rest):
         name = names[cand[i]]
@@ -80,12 +110,12 @@ def analyse(
             dropped.append(Dropped(name, [], "has no effect on the measurements"))
             continue
         coef = coefs[:, col]
-        order = np.argsort(-np.abs(coef))
-        absorbed = [(names[kept[k]], float(coef[k])) for k in order[:3] if abs(coef[k]) > 1e-3]
+        largest = np.argsort(-np.abs(coef))
+        absorbed = [(names[kept[k]], float(coef[k])) for k in largest[:3] if abs(coef[k]) > 1e-3]
         dropped.append(Dropped(name, absorbed, "a combination of kept parameters"))
     if rank:
         s = np.linalg.svd(basis, compute_uv=False)
         condition = float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
     else:
         condition = float("inf")
-    return Identifiability(list(names), kept, dropped, condition, diag)
+    return Identifiability(list(names), kept, dropped, condition, residual_norm)

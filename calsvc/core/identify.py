@@ -4,12 +4,20 @@
 
 1. start the instrument->base transform by rigid registration of the nominal predictions onto the
    measurements (the IRB120 paper's §2.3, done as a proper rigid fit);
-2. find the identifiable parameters (pivoted QR of the scaled regressor) and refuse data that
-   cannot identify what a well-spread pose set would;
-3. "before": fit base and markers only, with the nominal kinematics (how the seeds measure the
-   uncalibrated robot); "after": fit every identifiable parameter;
-4. standard errors from the weighted Jacobian at the solution, scaled by the reduced chi-square;
-   correlations; error statistics on the calibration and validation sets.
+2. "before": fit base and markers only, with the nominal kinematics (how the seeds measure the
+   uncalibrated robot); refuse degenerate data (markers that do not move with the robot, a before
+   error no robot of this size can have);
+3. find the identifiable parameters in the gauge order of :mod:`calsvc.core.identifiability`
+   (base, markers, then joints), judged at the stated marker offsets (what ``design`` sees), and
+   refuse data that cannot identify what a well-spread pose set would;
+4. "after": the maximum a posteriori fit of every identifiable parameter: the priors of
+   :mod:`calsvc.core.priors` are extra rows of the same Levenberg-Marquardt problem. Poses with a
+   gross error (any of their markers) are flagged and the fit repeated without them; the noise is
+   estimated from the residuals and the data weighted by it (so the priors weigh what they should);
+   parameters whose information comes mostly from the prior are held at their nominal values;
+5. posterior standard errors ``(J'WJ / s^2 + P)^-1``, each parameter's share of information from
+   the data, correlations; error statistics (positions, and orientations for full poses) on the
+   calibration and validation sets, both screened for outlier poses.
 """
 
 from __future__ import annotations
@@ -28,12 +36,17 @@ from calsvc.core.errormodel import ErrorModel
 from calsvc.core.frames import register
 from calsvc.core.identifiability import Identifiability, analyse
 from calsvc.core.observations import Observations
+from calsvc.core.priors import DEFAULT_GROUPS, Priors
 from calsvc.core.se3 import Array
 from calsvc.core.stats import ErrorStats, error_stats, position_errors, robust_sigma
 
 
 class InsufficientData(ValueError):
     """The observations cannot identify the parameters a well-spread pose set would."""
+
+
+class DegenerateData(InsufficientData):
+    """The observations cannot come from this robot moving this marker (refused, not fitted)."""
 
 
 @dataclass(frozen=True)
@@ -55,10 +68,25 @@ class IdentifyOptions:
     free: tuple[str, ...] | None = None
     """When given, only these parameters (or prefixes ending in '.') may be identified."""
     outlier_sigma: float = 5.0
+    """A pose is an outlier when one of its markers is off by more than this x (median + robust sigma)."""
     refit_without_outliers: bool = True
-    """With a robust loss: fit again, plainly, without the observations the robust fit flagged."""
+    """Fit again (plain loss) without the poses flagged as outliers, until no new one is flagged."""
+    max_outlier_fraction: float = 0.25
+    """More flagged poses than this share are not rejected (the model, not the data, is wrong): a warning."""
     check_data: bool = True
     condition_warning: float = 1e3
+    priors: Priors | None = field(default_factory=Priors)
+    """Prior sigma per parameter (:mod:`calsvc.core.priors`); None: maximum likelihood, no prior."""
+    min_information: float = 0.5
+    """Parameters with less than this share of their information from the data stay at nominal."""
+    estimate_noise: bool = True
+    """Weight the data by the noise estimated from the residuals (and scale the covariance by it)."""
+    noise_warning: float = 3.0
+    """Warn when the stated sigma is off by more than this factor (either way)."""
+    min_motion: float = 0.1
+    """Refuse data whose measured points spread less than this x the nominal model's marker motion."""
+    max_before: float = 0.2
+    """Refuse data whose before RMS exceeds this x the robot's size (sum of its link lengths)."""
 
 
 @dataclass
@@ -66,7 +94,44 @@ class ParameterEstimate:
     name: str
     value: float
     std: float
+    """Posterior standard deviation."""
     unit: str
+    prior_std: float | None = None
+    """Prior standard deviation (None: free)."""
+    information: float = 1.0
+    """Share of the parameter's information from the data: 1 - posterior variance / prior variance."""
+
+
+@dataclass
+class HeldParameter:
+    """An identifiable parameter the data did not determine: left at its nominal value (not written)."""
+
+    name: str
+    unit: str
+    prior_std: float
+    information: float
+
+
+@dataclass
+class NoiseEstimate:
+    """The noise the residuals show against the stated one (per row kind)."""
+
+    stated_sigma: float
+    """Position 1-sigma stated (m; the median of the rows' own sigmas when given)."""
+    sigma: float
+    """Position 1-sigma the residuals show (m)."""
+    stated_angular_sigma: float | None = None
+    angular_sigma: float | None = None
+
+    @property
+    def ratio(self) -> float:
+        return self.sigma / self.stated_sigma
+
+    def as_dict(self) -> dict[str, float | None]:
+        return {"stated_sigma": self.stated_sigma, "sigma": self.sigma, "ratio": self.ratio,
+                "stated_angular_sigma": self.stated_angular_sigma, "angular_sigma": self.angular_sigma,
+                "angular_ratio": (self.angular_sigma / self.stated_angular_sigma
+                                  if self.angular_sigma is not None and self.stated_angular_sigma else None)}
 
 
 @dataclass
@@ -93,6 +158,16 @@ class CalibrationResult:
     iterations: int
     seconds: float
     warnings: list[str] = field(default_factory=list)
+    held: list[HeldParameter] = field(default_factory=list)
+    noise: NoiseEstimate | None = None
+    orientation: dict[str, dict[str, ErrorStats]] = field(default_factory=dict)
+    """Orientation error (rad) before/after per set, for full-pose observations."""
+    validation_outliers: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    """Rows of the validation set in poses flagged as outliers (left out of its statistics)."""
+    priors: Priors | None = None
+    observations_pose: tuple[np.ndarray, np.ndarray] = field(
+        default_factory=lambda: (np.zeros(0, dtype=int), np.zeros(0, dtype=int)))
+    """Pose id per row of the calibration and validation sets (to name outlier poses)."""
 
     @property
     def chain(self) -> SerialChain:
@@ -120,6 +195,11 @@ class CalibrationResult:
             "markers": {m: _pose_dict(t) for m, t in self.markers.items()},
             "base_in_measurement": _pose_dict(self.base),
             "parameters": [p.__dict__ for p in self.parameters],
+            "held_at_nominal": [h.__dict__ | {"reason": "the data did not determine it (information mostly from "
+                                              "the prior): left at the nominal value, not written"}
+                                for h in self.held],
+            "priors": None if self.priors is None else self.priors.as_dict(),
+            "noise": None if self.noise is None else self.noise.as_dict(),
             "identifiable": len(ident.kept),
             "candidates": len(ident.kept) + len(ident.dropped),
             "dropped": [
@@ -135,13 +215,24 @@ class CalibrationResult:
             "per_marker": {
                 m: {phase: st.as_dict() for phase, st in v.items()} for m, v in self.per_marker.items()
             },
+            "orientation_statistics": {
+                s: {phase: st.as_dict() for phase, st in v.items()} for s, v in self.orientation.items()
+            },
             "outliers": int(np.sum(self.outliers)),
+            "outlier_poses": {"calibration": _pose_ids(self.outliers, self.observations_pose[0]),
+                              "validation": _pose_ids(self.validation_outliers, self.observations_pose[1])},
             "reduced_chi2": self.reduced_chi2,
             "iterations": self.iterations,
             "seconds": self.seconds,
             "warnings": self.warnings,
             "units": {"length": "m", "angle": "rad"},
         }
+
+
+def _pose_ids(mask: np.ndarray, pose: np.ndarray) -> list[int]:
+    if mask.size == 0 or mask.size != pose.size:
+        return []
+    return [int(p) for p in np.unique(pose[mask])]
 
 
 def _pose_dict(t: Array) -> dict[str, list[float]]:
@@ -153,10 +244,16 @@ def _matches(name: str, patterns: tuple[str, ...]) -> bool:
 
 
 class _Problem:
-    """Weighted residuals and Jacobian for a subset of the parameters, with a one-entry cache."""
+    """Weighted residuals and Jacobian for a subset of the parameters (data rows, then prior rows).
+
+    ``prior_sigma`` (per model parameter, inf = free) adds a row ``x_i / sigma_i`` per active
+    parameter with a prior; ``noise`` divides the data weights by the noise scale (position,
+    angle) the residuals showed. One-entry cache, plus full evaluations shared between problems.
+    """
 
     def __init__(self, model: ErrorModel, obs: Observations, active: list[int], x0: Array,
-                 options: IdentifyOptions, shared: dict[bytes, tuple[Array, Array]] | None = None) -> None:
+                 options: IdentifyOptions, shared: dict[bytes, tuple[Array, Array]] | None = None,
+                 prior_sigma: Array | None = None, noise: tuple[float, float] = (1.0, 1.0)) -> None:
         self.model, self.obs, self.active, self.x0 = model, obs, active, x0
         # Full-parameter evaluations shared between the problems of one calibration (the
         # identifiability probe and the fit start at the same point).
@@ -164,12 +261,22 @@ class _Problem:
         self.joints = any(not model.names[i].startswith(("base.", "marker.")) for i in active)
         sigma = obs.sigma if obs.sigma is not None else np.full(obs.rows, options.default_sigma)
         sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, options.default_sigma)
+        self.stated_sigma = float(np.median(sigma)) if sigma.size else options.default_sigma
         if obs.full_pose:
             w = np.column_stack([np.repeat(1.0 / sigma[:, None], 3, 1), np.full((obs.rows, 3),
                                  1.0 / options.angular_sigma)])
+            kind = np.tile([0, 0, 0, 1, 1, 1], obs.rows)
         else:
             w = np.repeat(1.0 / sigma[:, None], 3, 1)
-        self.weights = w.reshape(-1)
+            kind = np.zeros(3 * obs.rows, dtype=int)
+        self.stated_weights = w.reshape(-1)
+        self.angular_rows = kind == 1
+        self.noise = noise
+        self.weights = self.stated_weights / np.where(self.angular_rows, noise[1], noise[0])
+        self.n_data = self.weights.size
+        ps = np.full(len(active), np.inf) if prior_sigma is None else np.asarray(prior_sigma, dtype=float)[active]
+        self.prior_w = np.where(np.isfinite(ps), 1.0 / ps, 0.0)
+        self.prior_rows = np.flatnonzero(self.prior_w > 0)
         self.angular = 1.0 if obs.full_pose else 0.0
         self._key: bytes | None = None
         self._rkey: bytes | None = None
@@ -180,10 +287,16 @@ class _Problem:
         x[self.active] = z
         return x
 
+    def _with_prior(self, r: Array, z: Array) -> Array:
+        if not self.prior_rows.size:
+            return r
+        return np.concatenate([r, self.prior_w[self.prior_rows] * z[self.prior_rows]])
+
     def residuals(self, z: Array) -> Array:
         key = z.tobytes()
         if key != self._key and key != self._rkey:
-            self._r = self.model.residuals(self.full(z), self.obs, self.angular) * self.weights
+            r = self.model.residuals(self.full(z), self.obs, self.angular) * self.weights
+            self._r = self._with_prior(r, z)
             self._rkey = key
         return self._r
 
@@ -197,10 +310,20 @@ class _Problem:
                     self.shared.clear()
                 self.shared[xkey] = self.model.residuals_and_jacobian(x, self.obs, self.angular, joints=self.joints)
             r, j = self.shared[xkey]
-            self._r = r * self.weights
-            self._j = j[:, self.active] * self.weights[:, None]
+            self._r = self._with_prior(r * self.weights, z)
+            jac = j[:, self.active] * self.weights[:, None]
+            if self.prior_rows.size:
+                rows = np.zeros((self.prior_rows.size, len(self.active)))
+                rows[np.arange(self.prior_rows.size), self.prior_rows] = self.prior_w[self.prior_rows]
+                jac = np.vstack([jac, rows])
+            self._j = jac
             self._key = self._rkey = key
         return self._j
+
+    def data_residuals(self, z: Array) -> Array:
+        """Data rows weighted by the stated sigmas (no noise scale, no prior rows)."""
+        r: Array = self.residuals(z)[: self.n_data] / self.weights * self.stated_weights
+        return r
 
 
 def _solve(problem: _Problem, options: IdentifyOptions) -> Fit:
@@ -258,12 +381,57 @@ def _levenberg_marquardt(problem: _Problem, z: Array, max_iterations: int) -> Fi
     return Fit(problem.full(z), max_iterations, 0.5 * cost, False, "iteration limit reached")
 
 
+def _row_errors(model: ErrorModel, x: Array, obs: Observations) -> tuple[Array, Array | None]:
+    """Per row: position error (m) and, for full poses, orientation error (rad)."""
+    poses = model.predict(x, obs)
+    e = position_errors(poses[:, :3, 3], obs.position)
+    if obs.quaternion is None:
+        return e, None
+    rm = se3.quat_to_matrix(obs.quaternion)
+    angle: Array = np.linalg.norm(se3.log3(np.swapaxes(rm, -1, -2) @ poses[:, :3, :3]), axis=-1)
+    return e, angle
+
+
+def _far(values: Array, factor: float) -> np.ndarray:
+    spread = robust_sigma(values) + float(np.median(values))
+    far: np.ndarray = values > factor * max(spread, 1e-12)
+    return far
+
+
 def _flag_outliers(model: ErrorModel, x: Array, obs: Observations, opts: IdentifyOptions) -> np.ndarray:
-    """Observations whose error is far beyond the typical one (median + robust sigma)."""
-    e_cal = position_errors(model.predict(x, obs)[:, :3, 3], obs.position)
-    spread = robust_sigma(e_cal) + float(np.median(e_cal))
-    flagged: np.ndarray = e_cal > opts.outlier_sigma * max(spread, 1e-12)
+    """Rows of the poses where any marker is far beyond the typical error (median + robust sigma):
+    a pose with one bad marker is flagged whole (its joint reading or its timing is suspect)."""
+    e, angle = _row_errors(model, x, obs)
+    rows = _far(e, opts.outlier_sigma)
+    if angle is not None:
+        rows |= _far(angle, opts.outlier_sigma)
+    flagged: np.ndarray = np.isin(obs.pose, np.unique(obs.pose[rows]))
     return flagged
+
+
+def _check_motion(model: ErrorModel, x: Array, obs: Observations, opts: IdentifyOptions) -> None:
+    """Refuse points that do not move with the robot, and before errors no robot of this size has."""
+    predicted = model.predict(x, obs)[:, :3, 3]
+    spread_measured = float(np.sqrt(np.mean(np.sum((obs.position - obs.position.mean(0)) ** 2, axis=1))))
+    spread_nominal = float(np.sqrt(np.mean(np.sum((predicted - predicted.mean(0)) ** 2, axis=1))))
+    if spread_nominal > 0 and spread_measured < opts.min_motion * spread_nominal:
+        raise DegenerateData(
+            f"the measured points spread over {spread_measured * 1e3:.3g} mm (RMS about their centre) while the "
+            f"robot moved its markers over {spread_nominal * 1e3:.3g} mm: the instrument is not measuring this "
+            "robot's markers (wrong instrument, marker or world?)"
+        )
+    chain = model.chain
+    size = sum(float(np.linalg.norm(j.placement[:3, 3])) for j in chain.joints) + float(
+        np.linalg.norm(chain.tip[:3, 3]))
+    size += max((float(np.linalg.norm(t[:3, 3])) for t in model.marker_start.values()), default=0.0)
+    e = position_errors(predicted, obs.position)
+    before = float(np.sqrt(np.mean(e**2)))
+    if size > 0 and before > opts.max_before * size:
+        raise DegenerateData(
+            f"the error before calibration is {before * 1e3:.4g} mm RMS on a robot of {size * 1e3:.4g} mm "
+            "(sum of its link lengths): physically implausible, the measurements do not come from this "
+            "robot model (wrong robot, joint order or units?)"
+        )
 
 
 def initial_base(chain: SerialChain, obs: Observations, marker0: Mapping[str, Array]) -> Array:
@@ -359,12 +527,16 @@ def calibrate(
                         opts.tol)
         frame_kept = [frame_candidates[i] for i in local.kept]
     before = _solve(_Problem(model, obs, frame_kept, x0, opts), opts)
+    if opts.check_data:
+        _check_motion(model, before.x, obs, opts)
+    prior_sigma = _prior_sigma(model, opts.priors)
+    x_struct = _structure_point(model, before.x, prior_sigma)
     shared: dict[bytes, tuple[Array, Array]] = {}
-    probe = _Problem(model, obs, list(range(model.size)), before.x, opts, shared)
-    ident = analyse(probe.jacobian(before.x), model.names, opts.tol, candidates)
+    probe = _Problem(model, obs, list(range(model.size)), x_struct, opts, shared)
+    ident = analyse(probe.jacobian(x_struct), model.names, opts.tol, candidates)
     warnings: list[str] = []
     if opts.check_data:
-        needed = structural_rank(model, candidates, opts.tol, before.x)
+        needed = structural_rank(model, candidates, opts.tol, x_struct)
         if ident.rank < needed:
             rows_per_pose = 6 if obs.full_pose else 3 * len(markers)
             min_poses = int(np.ceil(needed / rows_per_pose)) + 1
@@ -377,63 +549,196 @@ def calibrate(
             f"condition number {ident.condition:.3g}: the poses are poorly spread, some parameters are weakly "
             "determined (spread the joints over more of their range)"
         )
-    after_problem = _Problem(model, obs, ident.kept, before.x, opts, shared)
+    active = list(ident.kept)
+    after_problem = _Problem(model, obs, active, before.x, opts, shared, prior_sigma)
     after = _solve(after_problem, opts)
     if not after.success:
         warnings.append(f"the solver stopped early: {after.message}")
     x = after.x
+    plain = replace(opts, loss="linear")
+    # Outliers, per pose: flag, fit again without them (plain loss), until no new pose is flagged.
     outliers = _flag_outliers(model, x, obs, opts)
-    if opts.loss != "linear" and opts.refit_without_outliers and np.any(outliers):
-        # The robust loss finds the outliers but still leans on them a little; the plain fit of what
-        # is left is the estimate (and its covariance the honest one).
-        plain = replace(opts, loss="linear")
-        after_problem = _Problem(model, obs.subset(~outliers), ident.kept, x, plain)
+    rejected = np.zeros(obs.rows, dtype=bool)
+    fit_set = obs
+    for _ in range(3 if opts.refit_without_outliers else 0):
+        if not np.any(outliers & ~rejected):
+            break
+        total = rejected | outliers
+        n_out = len(np.unique(obs.pose[total]))
+        if n_out > opts.max_outlier_fraction * obs.n_poses:
+            warnings.append(
+                f"{n_out} of {obs.n_poses} poses disagree with the model by more than {opts.outlier_sigma:g} x "
+                "the typical error: too many to be outliers, none more rejected (does the model fit the data?)")
+            break
+        rejected = total
+        fit_set = obs.subset(~rejected)
+        after_problem = _Problem(model, fit_set, active, x, plain, prior_sigma=prior_sigma)
         after = _solve(after_problem, plain)
         x = after.x
-    # Uncertainty.
-    r = after_problem.residuals(x[ident.kept])
-    jac = after_problem.jacobian(x[ident.kept])
-    dof = max(r.size - len(ident.kept), 1)
-    reduced = float(r @ r / dof)
-    norms = np.linalg.norm(jac, axis=0)
-    scale = np.where(norms > 0, norms, 1.0)
-    js = jac / scale
-    try:
-        cov_s = np.linalg.inv(js.T @ js)
-    except np.linalg.LinAlgError:
-        cov_s = np.linalg.pinv(js.T @ js)
-    cov = cov_s / np.outer(scale, scale) * reduced
-    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+        outliers = _flag_outliers(model, x, obs, opts)
+    if opts.refit_without_outliers:
+        outliers = rejected
+    # Noise: the residuals' sigma weighs the data against the priors (a few fixed-point steps).
+    noise = (1.0, 1.0)
+    fit_opts = plain if fit_set is not obs or opts.loss == "linear" else opts
+    if opts.estimate_noise:
+        for _ in range(4):
+            estimate = _noise_scales(after_problem, x[active])
+            if max(abs(np.log(estimate[0] / noise[0])), abs(np.log(estimate[1] / noise[1]))) < 0.05:
+                break
+            noise = estimate
+            after_problem = _Problem(model, fit_set, active, x, fit_opts, prior_sigma=prior_sigma, noise=noise)
+            if not after_problem.prior_rows.size:
+                break  # the noise scale does not move a fit without priors
+            after = _solve(after_problem, fit_opts)
+            x = after.x
+    # Parameters the data did not determine stay at nominal (not written).
+    cov, share = _posterior(after_problem, x[active])
+    held: list[HeldParameter] = []
+    low = [k for k, i in enumerate(active) if share[k] < opts.min_information]
     kinds = model.kinds()
+    if low:
+        held = [HeldParameter(model.names[active[k]], model.UNITS[kinds[active[k]]], float(prior_sigma[active[k]]),
+                              float(share[k])) for k in low]
+        x = x.copy()
+        x[[active[k] for k in low]] = 0.0
+        active = [i for k, i in enumerate(active) if k not in set(low)]
+        after_problem = _Problem(model, fit_set, active, x, fit_opts, prior_sigma=prior_sigma, noise=noise)
+        after = _solve(after_problem, fit_opts)
+        x = after.x
+        cov, share = _posterior(after_problem, x[active])
+    # Uncertainty.
+    r = after_problem.data_residuals(x[active])
+    dof = max(r.size - float(np.sum(share)), 1.0)
+    reduced = float(r @ r / dof)
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
     parameters = [
-        ParameterEstimate(model.names[i], float(x[i]), float(s), model.UNITS[kinds[i]])
-        for i, s in zip(ident.kept, std, strict=True)
+        ParameterEstimate(model.names[i], float(x[i]), float(sd), model.UNITS[kinds[i]],
+                          None if not np.isfinite(prior_sigma[i]) else float(prior_sigma[i]), float(sh))
+        for i, sd, sh in zip(active, std, share, strict=True)
     ]
-    d = np.sqrt(np.diag(cov_s))
-    corr = cov_s / np.outer(d, d)
+    d = np.where(std > 0, std, 1.0)
+    corr = cov / np.outer(d, d)
     correlations = [
-        (model.names[ident.kept[a]], model.names[ident.kept[b]], float(corr[a, b]))
-        for a in range(len(ident.kept)) for b in range(a + 1, len(ident.kept)) if abs(corr[a, b]) > 0.95
+        (model.names[active[a]], model.names[active[b]], float(corr[a, b]))
+        for a in range(len(active)) for b in range(a + 1, len(active)) if abs(corr[a, b]) > 0.95
     ]
     correlations.sort(key=lambda t: -abs(t[2]))
-    # Statistics.
+    noise_estimate = _noise_estimate(after_problem, x[active], opts)
+    if noise_estimate.ratio > opts.noise_warning or noise_estimate.ratio < 1.0 / opts.noise_warning:
+        warnings.append(
+            f"the stated position sigma {noise_estimate.stated_sigma * 1e6:.3g} um is off: the residuals show "
+            f"{noise_estimate.sigma * 1e6:.3g} um ({noise_estimate.ratio:.2g} x; reduced chi-square {reduced:.3g}); "
+            "the data are weighted by the estimate (state --sigma or unmodelled errors?)")
+    ang = noise_estimate.angular_sigma
+    if ang is not None and noise_estimate.stated_angular_sigma:
+        ratio = ang / noise_estimate.stated_angular_sigma
+        if ratio > opts.noise_warning or ratio < 1.0 / opts.noise_warning:
+            warnings.append(
+                f"the stated angular sigma {noise_estimate.stated_angular_sigma * 1e3:.3g} mrad is off: the residuals "
+                f"show {ang * 1e3:.3g} mrad ({ratio:.2g} x)")
+    # Statistics, on the poses not flagged as outliers (validation screened the same way).
+    val_outliers = np.zeros(0, dtype=bool)
+    if validation is not None:
+        val_outliers = _flag_outliers(model, x, validation, opts)
+        if len(np.unique(validation.pose[val_outliers])) > opts.max_outlier_fraction * validation.n_poses:
+            warnings.append(f"{len(np.unique(validation.pose[val_outliers]))} of {validation.n_poses} validation "
+                            "poses disagree with the calibrated model: too many to be outliers, all kept")
+            val_outliers = np.zeros(validation.rows, dtype=bool)
     statistics: dict[str, dict[str, ErrorStats]] = {}
+    orientation: dict[str, dict[str, ErrorStats]] = {}
     per_marker: dict[str, dict[str, ErrorStats]] = {}
-    sets = {"calibration": obs} | ({"validation": validation} if validation is not None else {})
-    for label, data in sets.items():
-        e_before = position_errors(model.predict(before.x, data)[:, :3, 3], data.position)
-        e_after = position_errors(model.predict(x, data)[:, :3, 3], data.position)
+    sets = {"calibration": (obs, rejected)} | (
+        {"validation": (validation, val_outliers)} if validation is not None else {})
+    for label, (data, mask) in sets.items():
+        data = data.subset(~mask) if np.any(mask) else data
+        e_before, a_before = _row_errors(model, before.x, data)
+        e_after, a_after = _row_errors(model, x, data)
         statistics[label] = {"before": error_stats(e_before), "after": error_stats(e_after)}
+        if a_before is not None and a_after is not None:
+            orientation[label] = {"before": error_stats(a_before), "after": error_stats(a_after)}
         names_arr = np.array(data.marker, dtype=object)
         for m in data.markers:
             sel = names_arr == m
             per_marker.setdefault(m, {})[f"{label}_before"] = error_stats(e_before[sel])
             per_marker[m][f"{label}_after"] = error_stats(e_after[sel])
     if np.any(outliers):
-        warnings.append(f"{int(outliers.sum())} observations look like outliers (> {opts.outlier_sigma:g} x typical)")
+        warnings.append(
+            f"{len(np.unique(obs.pose[outliers]))} calibration poses look like outliers (a marker > "
+            f"{opts.outlier_sigma:g} x the typical error): left out of the fit and the statistics")
+    if np.any(val_outliers):
+        warnings.append(f"{len(np.unique(validation.pose[val_outliers]))} validation poses look like "  # type: ignore[union-attr]
+                        "outliers: left out of the validation statistics")
+    if held:
+        warnings.append(f"{len(held)} identifiable parameters were not determined by the data (most of their "
+                        "information is the prior's) and stay at nominal: " + ", ".join(h.name for h in held))
     return CalibrationResult(
         model=model, x=x, x_before=before.x, identifiability=ident, parameters=parameters,
         statistics=statistics, per_marker=per_marker, correlations=correlations, outliers=outliers,
         reduced_chi2=reduced, iterations=after.iterations, seconds=time.perf_counter() - started,
-        warnings=warnings,
+        warnings=warnings, held=held, noise=noise_estimate, orientation=orientation,
+        validation_outliers=val_outliers, priors=opts.priors,
+        observations_pose=(obs.pose, validation.pose if validation is not None else np.zeros(0, dtype=int)),
     )
+
+
+def _prior_sigma(model: ErrorModel, priors: Priors | None) -> Array:
+    if priors is None:
+        return np.full(model.size, np.inf)
+    return priors.sigmas(model.names, model.prior_groups(), model.kinds())
+
+
+def _structure_point(model: ErrorModel, x: Array, prior_sigma: Array) -> Array:
+    """Where identifiability is judged: the fitted base, each marker at its stated offset when the fit
+    put it within its tolerance (what ``design`` sees), else where the fit put it (the stated offset
+    was wrong, and the real lever arm decides what the data can see)."""
+    out = x.copy()
+    groups = model.prior_groups()
+    for sl in model.marker_slices.values():
+        idx = range(sl.start, sl.stop)
+        lengths = [i for i in idx if groups[i] == "marker-lengths"]
+        tol = min((float(prior_sigma[i]) for i in lengths), default=np.inf)
+        tol = tol if np.isfinite(tol) else DEFAULT_GROUPS["marker-lengths"]
+        if float(np.linalg.norm(x[lengths])) <= tol:
+            out[sl] = 0.0
+    return out
+
+
+def _posterior(problem: _Problem, z: Array) -> tuple[Array, Array]:
+    """Posterior covariance of the active parameters and each one's share of information from the data."""
+    jac = problem.jacobian(z)[: problem.n_data]
+    prior = problem.prior_w**2
+    info = jac.T @ jac + np.diag(prior)
+    scale = np.sqrt(np.diag(info))
+    scale = np.where(scale > 0, scale, 1.0)
+    scaled = info / np.outer(scale, scale)
+    try:
+        cov_s = np.linalg.inv(scaled)
+    except np.linalg.LinAlgError:
+        cov_s = np.linalg.pinv(scaled)
+    cov: Array = cov_s / np.outer(scale, scale)
+    share: Array = np.clip(1.0 - np.diag(cov) * prior, 0.0, 1.0)
+    return cov, share
+
+
+def _noise_scales(problem: _Problem, z: Array) -> tuple[float, float]:
+    """(position, angle) noise scale: sqrt of each row kind's chi-square per degree of freedom."""
+    _, share = _posterior(problem, z)
+    r = problem.data_residuals(z)
+    p_eff = float(np.sum(share))
+    out = []
+    for rows in (~problem.angular_rows, problem.angular_rows):
+        m = int(np.sum(rows))
+        if m == 0:
+            out.append(1.0)
+            continue
+        dof = max(m - p_eff * m / r.size, 1.0)
+        out.append(max(float(np.sqrt(np.sum(r[rows] ** 2) / dof)), 1e-6))
+    return out[0], out[1]
+
+
+def _noise_estimate(problem: _Problem, z: Array, opts: IdentifyOptions) -> NoiseEstimate:
+    pos, ang = _noise_scales(problem, z)
+    full = bool(np.any(problem.angular_rows))
+    return NoiseEstimate(problem.stated_sigma, problem.stated_sigma * pos,
+                         opts.angular_sigma if full else None, opts.angular_sigma * ang if full else None)
