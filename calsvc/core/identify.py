@@ -583,7 +583,7 @@ def calibrate(
     fit_opts = plain if fit_set is not obs or opts.loss == "linear" else opts
     if opts.estimate_noise:
         for _ in range(4):
-            estimate = _noise_scales(after_problem, x[active])
+            estimate = _noise_scales(after_problem, x[active], robust=fit_opts.loss != "linear")
             if max(abs(np.log(estimate[0] / noise[0])), abs(np.log(estimate[1] / noise[1]))) < 0.05:
                 break
             noise = estimate
@@ -624,7 +624,7 @@ def calibrate(
         for a in range(len(active)) for b in range(a + 1, len(active)) if abs(corr[a, b]) > 0.95
     ]
     correlations.sort(key=lambda t: -abs(t[2]))
-    noise_estimate = _noise_estimate(after_problem, x[active], opts)
+    noise_estimate = _noise_estimate(after_problem, x[active], opts, robust=fit_opts.loss != "linear")
     if noise_estimate.ratio > opts.noise_warning or noise_estimate.ratio < 1.0 / opts.noise_warning:
         warnings.append(
             f"the stated position sigma {noise_estimate.stated_sigma * 1e6:.3g} um is off: the residuals show "
@@ -721,8 +721,9 @@ def _posterior(problem: _Problem, z: Array) -> tuple[Array, Array]:
     return cov, share
 
 
-def _noise_scales(problem: _Problem, z: Array) -> tuple[float, float]:
-    """(position, angle) noise scale: sqrt of each row kind's chi-square per degree of freedom."""
+def _noise_scales(problem: _Problem, z: Array, robust: bool = False) -> tuple[float, float]:
+    """(position, angle) noise scale: sqrt of each row kind's chi-square per degree of freedom
+    (``robust``: from the median absolute residual, for fits that keep outliers under a robust loss)."""
     _, share = _posterior(problem, z)
     r = problem.data_residuals(z)
     p_eff = float(np.sum(share))
@@ -733,12 +734,16 @@ def _noise_scales(problem: _Problem, z: Array) -> tuple[float, float]:
             out.append(1.0)
             continue
         dof = max(m - p_eff * m / r.size, 1.0)
-        out.append(max(float(np.sqrt(np.sum(r[rows] ** 2) / dof)), 1e-6))
+        if robust:
+            scale = robust_sigma(r[rows]) * float(np.sqrt(m / dof))
+        else:
+            scale = float(np.sqrt(np.sum(r[rows] ** 2) / dof))
+        out.append(max(scale, 1e-6))
     return out[0], out[1]
 
 
-def _noise_estimate(problem: _Problem, z: Array, opts: IdentifyOptions) -> NoiseEstimate:
-    pos, ang = _noise_scales(problem, z)
+def _noise_estimate(problem: _Problem, z: Array, opts: IdentifyOptions, robust: bool) -> NoiseEstimate:
+    pos, ang = _noise_scales(problem, z, robust)
     full = bool(np.any(problem.angular_rows))
     return NoiseEstimate(problem.stated_sigma, problem.stated_sigma * pos,
                          opts.angular_sigma if full else None, opts.angular_sigma * ang if full else None)
