@@ -690,15 +690,14 @@ def _prior_sigma(model: ErrorModel, priors: Priors | None) -> Array:
 
 def _structure_point(model: ErrorModel, x: Array, prior_sigma: Array) -> Array:
     """Where identifiability is judged: the fitted base, each marker at its stated offset when the fit
-    put it within its tolerance (what ``design`` sees), else where the fit put it (the stated offset
-    was wrong, and the real lever arm decides what the data can see)."""
+    put it within its tolerance (at most 5 mm; what ``design`` sees), else where the fit put it (the
+    stated offset was wrong, and the real lever arm decides what the data can see)."""
     out = x.copy()
     groups = model.prior_groups()
     for sl in model.marker_slices.values():
         idx = range(sl.start, sl.stop)
         lengths = [i for i in idx if groups[i] == "marker-lengths"]
-        tol = min((float(prior_sigma[i]) for i in lengths), default=np.inf)
-        tol = tol if np.isfinite(tol) else DEFAULT_GROUPS["marker-lengths"]
+        tol = min([float(prior_sigma[i]) for i in lengths] + [DEFAULT_GROUPS["marker-lengths"]])
         if float(np.linalg.norm(x[lengths])) <= tol:
             out[sl] = 0.0
     return out
@@ -734,11 +733,8 @@ def _noise_scales(problem: _Problem, z: Array, robust: bool = False) -> tuple[fl
             out.append(1.0)
             continue
         dof = max(m - p_eff * m / r.size, 1.0)
-        if robust:
-            scale = robust_sigma(r[rows]) * float(np.sqrt(m / dof))
-        else:
-            scale = float(np.sqrt(np.sum(r[rows] ** 2) / dof))
-        out.append(max(scale, 1e-6))
+        rms = robust_sigma(r[rows]) * float(np.sqrt(m / dof)) if robust else float(np.sqrt(np.sum(r[rows] ** 2) / dof))
+        out.append(max(rms, 1e-6))
     return out[0], out[1]
 
 
