@@ -117,3 +117,55 @@ def test_sphere_fit_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert main(["sphere-fit", str(path), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert np.allclose(res["centre"], [0.5, 0.2, 0.9], atol=1e-9) and abs(res["radius"] - 0.1) < 1e-9
+
+
+def test_identify_priors_noise_and_outlier_flags(data: tuple[Path, Truth], tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    d, _ = data
+    obs = read_csv(d / "cal.csv")
+    bad = obs.position.copy()
+    bad[7] += 0.03  # one gross error
+    write_csv(tmp_path / "bad.csv", type(obs)(obs.pose, obs.q, obs.marker, bad, sigma=obs.sigma))
+    out = tmp_path / "r"
+    code = main(["identify", "--robot", "irb2000", "--observations", str(tmp_path / "bad.csv"),
+                 "--marker", "smr=0.03,-0.02,0.08", "--out", str(out), "--prior", "joint-offsets=1mrad",
+                 "--prior", "joint6.=0.5mm", "--marker-tolerance", "2mm", "--json"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    params = {p["name"]: p for p in report["parameters"]}
+    assert params["joint2.q0"]["prior_std"] == pytest.approx(1e-3)
+    assert params["marker.smr.x"]["prior_std"] == pytest.approx(2e-3)
+    assert all(p["std"] <= p["prior_std"] for p in params.values() if p["prior_std"] is not None)
+    assert report["outlier_poses"]["calibration"] == [int(obs.pose[7])]
+    lines = (out / "errors.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    flagged = {r.split(",")[header.index("pose")] for r in lines[1:] if r.split(",")[header.index("outlier")] == "1"}
+    assert flagged == {str(int(obs.pose[7]))}
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--prior", "lengths=3mrad"], "lengths is an length group"),
+    (["--prior", "joint9.q0=1mrad"], "no such parameter"),
+    (["--marker-tolerance", "2mrad"], "a marker tolerance is a length"),
+    (["--no-priors", "--prior", "angles=1mrad"], "exclude each other"),
+])
+def test_bad_prior_flags_exit_2(data: tuple[Path, Truth], tmp_path: Path, args: list[str], message: str) -> None:
+    d, _ = data
+    run = subprocess.run([sys.executable, "-m", "calsvc.cli.main", "identify", "--robot", "irb2000",
+                          "--observations", str(d / "cal.csv"), "--out", str(tmp_path / "r"), *args],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and message in run.stderr and len(run.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()
+
+
+def test_degenerate_data_exit_2_naming_the_cause(data: tuple[Path, Truth], tmp_path: Path) -> None:
+    d, _ = data
+    obs = read_csv(d / "cal.csv")
+    frozen = np.array([1.2, -0.3, 0.4]) + np.random.default_rng(0).uniform(-10e-6, 10e-6, obs.position.shape)
+    write_csv(tmp_path / "frozen.csv", type(obs)(obs.pose, obs.q, obs.marker, frozen))
+    run = subprocess.run([sys.executable, "-m", "calsvc.cli.main", "identify", "--robot", "irb2000",
+                          "--observations", str(tmp_path / "frozen.csv"), "--out", str(tmp_path / "r")],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1
+    assert "frozen.csv" in run.stderr and "not measuring this robot's markers" in run.stderr
+    assert not (tmp_path / "r").exists()

@@ -12,6 +12,7 @@ import numpy as np
 from calsvc.cli.main import UsageError, busy
 from calsvc.core.frames import fit_sphere
 from calsvc.core.identify import IdentifyOptions, InsufficientData, calibrate
+from calsvc.core.priors import PriorError, Priors, apply_spec, parse_value
 from calsvc.io.models import load_model
 from calsvc.io.observations import InputError, read_csv
 from calsvc.io.results import write_result_dir
@@ -34,6 +35,22 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="robust loss against outliers (default: linear)")
     p.add_argument("--sigma", type=float, default=50e-6,
                    help="position 1-sigma in metres for rows without a sigma column (default 5e-5)")
+    p.add_argument("--angular-sigma", type=float, default=0.5e-3, metavar="RAD",
+                   help="orientation 1-sigma in radians for full-pose rows (default 5e-4)")
+    p.add_argument("--prior", action="append", default=[], metavar="NAME=SIGMA",
+                   help="prior 1-sigma of a parameter group (lengths, angles, joint-offsets, markers, base) or of "
+                        "a parameter / prefix (joint2.q0, joint6.), with a unit (mm, um, mrad, deg, ...) or 'free'; "
+                        "repeatable. Defaults: lengths=1mm angles=2mrad joint-offsets=5mrad base=free")
+    p.add_argument("--marker-tolerance", default="5mm", metavar="LENGTH",
+                   help="how far a marker may be from its stated offset: its prior 1-sigma (default 5mm; "
+                        "metres without a unit)")
+    p.add_argument("--no-priors", action="store_true",
+                   help="maximum likelihood: no prior at all (parameters may drift along directions the data "
+                        "hardly see)")
+    p.add_argument("--outlier-sigma", type=float, default=5.0, metavar="K",
+                   help="a pose is an outlier when a marker is off by more than K x the typical error (default 5)")
+    p.add_argument("--keep-outliers", action="store_true",
+                   help="flag outlier poses but keep them in the fit and the statistics")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=run_identify)
 
@@ -57,6 +74,29 @@ def parse_markers(specs: list[str]) -> dict[str, np.ndarray]:
     return out
 
 
+def parse_priors(specs: list[str], marker_tolerance: str, none: bool) -> Priors | None:
+    """The priors the identify flags describe (None: maximum likelihood)."""
+    if none:
+        if specs:
+            raise UsageError("--no-priors and --prior exclude each other")
+        return None
+    try:
+        try:
+            tolerance = float(marker_tolerance)
+        except ValueError:
+            tolerance, kind = parse_value(marker_tolerance)
+            if kind == "angle":
+                raise PriorError(f"{marker_tolerance!r} is an angle; a marker tolerance is a length") from None
+        if not tolerance > 0:
+            raise PriorError(f"{marker_tolerance!r}: must be positive")
+        priors = Priors().with_group("marker-lengths", tolerance)
+        for spec in specs:
+            priors = apply_spec(priors, spec)
+    except PriorError as exc:
+        raise UsageError(f"--prior/--marker-tolerance: {exc}") from None
+    return priors
+
+
 def run_identify(args: argparse.Namespace) -> int:
     source = load_model(robot=args.robot, urdf=args.urdf, tip=args.tip, table=args.table)
     markers = parse_markers(args.marker)
@@ -68,10 +108,17 @@ def run_identify(args: argparse.Namespace) -> int:
     if val is not None and set(val.markers) - set(cal.markers):
         raise InputError(f"{args.validation}: markers {sorted(set(val.markers) - set(cal.markers))} "
                          f"are not in {args.observations}")
-    options = IdentifyOptions(loss=args.loss, default_sigma=args.sigma)
+    if not args.angular_sigma > 0 or not args.outlier_sigma > 0:
+        raise UsageError("--angular-sigma and --outlier-sigma must be positive")
+    priors = parse_priors(args.prior, args.marker_tolerance, args.no_priors)
+    options = IdentifyOptions(loss=args.loss, default_sigma=args.sigma, angular_sigma=args.angular_sigma,
+                              priors=priors, outlier_sigma=args.outlier_sigma,
+                              refit_without_outliers=not args.keep_outliers)
     try:
         with busy(f"identifying {source.chain.name} from {cal.n_poses} poses", quiet=args.json):
             result = calibrate(source.chain, cal, val, marker0=markers, options=options)
+    except PriorError as exc:
+        raise UsageError(f"--prior: {exc}") from None
     except InsufficientData as exc:
         raise InputError(f"{args.observations}: {exc}") from exc
     regions = {"calibration": read_regions(args.observations)}
@@ -101,11 +148,26 @@ def print_summary(report: dict, out: Path) -> None:  # type: ignore[type-arg]
             st = phases[phase]
             table.add_row(label, phase, *(f"{st[k] * 1e3:.4f}" for k in ("mean", "rms", "max", "std")),
                           str(st["count"]))
+    orientation = report.get("orientation_statistics") or {}
+    for label, phases in orientation.items():
+        for phase in ("before", "after"):
+            st = phases[phase]
+            table.add_row(f"{label} (mrad)", phase, *(f"{st[k] * 1e3:.4f}" for k in ("mean", "rms", "max", "std")),
+                          str(st["count"]))
     console.print(table)
+    held = len(report.get("held_at_nominal") or [])
     console.print(
-        f"{report['identifiable']} of {report['candidates']} parameters identifiable, "
-        f"condition number {report['condition_number']:.3g}; results in {out}"
+        f"{report['identifiable']} of {report['candidates']} parameters identifiable"
+        + (f", {report['identifiable'] - held} determined by the data ({held} held at nominal)" if held else "")
+        + f", condition number {report['condition_number']:.3g}; results in {out}"
     )
+    noise = report.get("noise")
+    if noise:
+        line = f"noise: stated {noise['stated_sigma'] * 1e6:.3g} um, residuals {noise['sigma'] * 1e6:.3g} um"
+        if noise.get("angular_sigma") is not None:
+            line += (f"; angular stated {noise['stated_angular_sigma'] * 1e3:.3g} mrad, "
+                     f"residuals {noise['angular_sigma'] * 1e3:.3g} mrad")
+        console.print(line)
     for w in report["warnings"]:
         console.print(f"[yellow]warning:[/] {w}")
 

@@ -27,6 +27,9 @@ from calsvc.core.stats import position_errors
 
 ERRORS_CSV = "errors.csv"
 COLUMNS = ["set", "pose", "marker", "region", "error_before", "error_after", "x", "y", "z"]
+"""Required columns; ``outlier`` (1: the pose was flagged and left out of the fit and the statistics)
+and, for full-pose observations, ``angle_before``/``angle_after`` (orientation error, rad) follow."""
+EXTRA_COLUMNS = ["outlier", "angle_before", "angle_after"]
 
 Regions = Mapping[str, Mapping[int, str]]
 """Region label per pose id, per set ("calibration" / "validation")."""
@@ -51,6 +54,8 @@ class PoseErrors:
     after: np.ndarray
     position: np.ndarray
     """Measured positions in the instrument frame."""
+    outlier: np.ndarray | None = None
+    """Per row: the pose was flagged as an outlier (None: not known)."""
 
     @property
     def rows(self) -> int:
@@ -70,7 +75,7 @@ class PoseErrors:
         return PoseErrors(
             set=tuple(self.set[i] for i in pick), pose=self.pose[mask], marker=tuple(self.marker[i] for i in pick),
             region=tuple(self.region[i] for i in pick), before=self.before[mask], after=self.after[mask],
-            position=self.position[mask],
+            position=self.position[mask], outlier=None if self.outlier is None else self.outlier[mask],
         )
 
     def per_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -90,19 +95,37 @@ def _rows_of(pose_set: str, obs: Observations, before: np.ndarray, after: np.nda
     ]
 
 
+def _angle_errors(predicted: np.ndarray, obs: Observations) -> np.ndarray:
+    from calsvc.core import se3
+
+    if obs.quaternion is None:
+        return np.full(obs.rows, math.nan)
+    rm = se3.quat_to_matrix(obs.quaternion)
+    angle: np.ndarray = np.linalg.norm(se3.log3(np.swapaxes(rm, -1, -2) @ predicted[:, :3, :3]), axis=-1)
+    return angle
+
+
 def write_errors_csv(directory: Path | str, result: CalibrationResult, calibration: Observations,
                      validation: Observations | None = None, regions: Regions | None = None) -> Path:
-    """Write ``directory/errors.csv``: one row per observation with its error before and after."""
-    sets = {"calibration": calibration} | ({"validation": validation} if validation is not None else {})
+    """Write ``directory/errors.csv``: one row per observation with its error before and after, whether
+    its pose was flagged as an outlier and, for full poses, the orientation errors."""
+    sets = {"calibration": (calibration, result.outliers)} | (
+        {"validation": (validation, result.validation_outliers)} if validation is not None else {})
     rows: list[list[Any]] = []
-    for label, obs in sets.items():
+    for label, (obs, flags) in sets.items():
         before = position_errors(result.predict_before(obs), obs.position)
         after = position_errors(result.predict(obs), obs.position)
-        rows += _rows_of(label, obs, before, after, (regions or {}).get(label, {}))
+        outlier = flags if flags.shape == (obs.rows,) else np.zeros(obs.rows, dtype=bool)
+        a_before = _angle_errors(result.model.predict(result.x_before, obs), obs)
+        a_after = _angle_errors(result.model.predict(result.x, obs), obs)
+        for row, flag, ab, aa in zip(_rows_of(label, obs, before, after, (regions or {}).get(label, {})),
+                                     outlier, a_before, a_after, strict=True):
+            rows.append([*row, int(flag), "" if math.isnan(ab) else repr(float(ab)),
+                         "" if math.isnan(aa) else repr(float(aa))])
     path = Path(directory) / ERRORS_CSV
     with path.open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(COLUMNS)
+        writer.writerow(COLUMNS + EXTRA_COLUMNS)
         writer.writerows(rows)
     return path
 
@@ -121,12 +144,13 @@ def read_errors_csv(path: Path | str) -> PoseErrors:
     try:
         numbers = np.array([[float(r[c]) for c in ("error_before", "error_after", "x", "y", "z")] for r in rows])
         poses = np.array([int(r["pose"]) for r in rows])
+        outlier = np.array([int(r["outlier"] or 0) == 1 for r in rows]) if "outlier" in rows[0] else None
     except (TypeError, ValueError) as exc:
         raise ErrorsFileError(f"{path}: a numeric column holds a non-number ({exc})") from None
     return PoseErrors(
         set=tuple(r["set"] for r in rows), pose=poses, marker=tuple(r["marker"] for r in rows),
         region=tuple(r["region"] for r in rows), before=numbers[:, 0], after=numbers[:, 1],
-        position=numbers[:, 2:5],
+        position=numbers[:, 2:5], outlier=outlier,
     )
 
 
