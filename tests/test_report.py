@@ -203,3 +203,17 @@ def test_observations_for_another_robot_are_a_usage_error(calibrated: tuple[Path
     assert main(["report", str(out), "--observations", str(tmp_path / "other.csv"), "--out",
                  str(tmp_path / "x.html")]) == 2
     assert "marker_elsewhere" in capsys.readouterr().err
+
+
+def test_parameter_table_shows_posterior_prior_and_data_share() -> None:
+    from calsvc.report.html import parameter_table
+
+    report = {"parameters": [{"name": "joint2.q0", "value": 2e-4, "std": 3e-5, "unit": "rad", "prior_std": 5e-3,
+                              "information": 0.99996},
+                             {"name": "base.tx", "value": 1e-3, "std": 1e-5, "unit": "m", "prior_std": None,
+                              "information": 1.0}],
+              "held_at_nominal": [{"name": "joint6.rx", "unit": "rad", "prior_std": 2e-3, "information": 0.21}]}
+    page = parameter_table(report)
+    assert "posterior σ" in page and "prior σ" in page and "from the data" in page
+    assert "5.0000 mrad" in page and "free" in page and "100 %" in page
+    assert "joint6.rx" in page and "21 %" in page and "held at nominal" in page

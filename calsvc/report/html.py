@@ -48,6 +48,11 @@ def statistics_table(report: dict[str, Any]) -> str:
             st = phases[phase]
             rows.append([html.escape(pose_set), phase, *(f"{st[k] * MM:.4f}" for k in ("mean", "rms", "max", "std")),
                          str(st["count"])])
+    for pose_set, phases in (report.get("orientation_statistics") or {}).items():
+        for phase in ("before", "after"):
+            st = phases[phase]
+            rows.append([html.escape(pose_set) + " (orientation, mrad)", phase,
+                         *(f"{st[k] * MM:.4f}" for k in ("mean", "rms", "max", "std")), str(st["count"])])
     return _table(["set", "", "mean (mm)", "RMS (mm)", "max (mm)", "std (mm)", "n"], rows, numeric_from=2)
 
 
@@ -56,12 +61,25 @@ def _value(value: float, unit: str) -> str:
 
 
 def parameter_table(report: dict[str, Any]) -> str:
+    """Value, posterior sigma, prior sigma and the share of information from the data, per parameter;
+    then the identifiable parameters held at nominal because the data did not determine them."""
     rows = []
     for p in report["parameters"]:
         ratio = abs(p["value"]) / p["std"] if p["std"] > 0 else float("inf")
+        prior = p.get("prior_std")
         rows.append([html.escape(p["name"]), _value(p["value"], p["unit"]),
-                     _value(p["std"], p["unit"]).lstrip("+"), f"{ratio:.1f}"])
-    return _table(["parameter", "value", "standard error", "|value| / σ"], rows)
+                     _value(p["std"], p["unit"]).lstrip("+"),
+                     "free" if prior is None else _value(prior, p["unit"]).lstrip("+"),
+                     f"{100 * p.get('information', 1.0):.0f} %", f"{ratio:.1f}"])
+    table = _table(["parameter", "value", "posterior σ", "prior σ", "from the data", "|value| / σ"], rows)
+    held = report.get("held_at_nominal") or []
+    if held:
+        hrows = [[html.escape(h["name"]), _value(h["prior_std"], h["unit"]).lstrip("+"),
+                  f"{100 * h['information']:.0f} %"] for h in held]
+        table += ("<p>Identifiable, but most of their information would come from the prior: held at the "
+                  "nominal value and not written into the URDFs.</p>"
+                  + _table(["held at nominal", "prior σ", "from the data"], hrows))
+    return table
 
 
 def correlation_table(report: dict[str, Any]) -> str:
@@ -93,11 +111,27 @@ def _header(data: ResultData) -> str:
     facts = [("result directory", str(data.directory)), ("robot", data.robot), ("tip frame", str(r.get("tip", ""))),
              ("markers", ", ".join(r.get("markers", {})) or "—"), ("model source", str(r.get("model_source", "—"))),
              ("per-pose errors", data.errors_source), ("reduced χ²", f"{r.get('reduced_chi2', float('nan')):.3g}"),
-             ("outliers", str(r.get("outliers", 0))), ("generated", when)]
+             ("outliers", _outlier_text(r)), ("noise", _noise_text(r)), ("generated", when)]
     if "campaign" in r:
         facts.insert(1, ("campaign", f"{r['campaign']} (cell {r.get('cell', '?')})"))
     rows = [[html.escape(k), html.escape(v)] for k, v in facts]
     return _table(None, rows, numeric_from=9)
+
+
+def _outlier_text(r: dict[str, Any]) -> str:
+    poses = r.get("outlier_poses") or {}
+    parts = [f"{label}: poses {', '.join(str(p) for p in ids)}" for label, ids in poses.items() if ids]
+    return "; ".join(parts) if parts else str(r.get("outliers", 0))
+
+
+def _noise_text(r: dict[str, Any]) -> str:
+    n = r.get("noise")
+    if not n:
+        return "—"
+    text = f"stated {n['stated_sigma'] * 1e6:.3g} µm, residuals {n['sigma'] * 1e6:.3g} µm"
+    if n.get("angular_sigma") is not None:
+        text += f"; stated {n['stated_angular_sigma'] * MM:.3g} mrad, residuals {n['angular_sigma'] * MM:.3g} mrad"
+    return text
 
 
 def _figure_html(spec: FigureSpec, png: bytes, file_name: str) -> str:
