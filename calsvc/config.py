@@ -17,8 +17,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from calsvc.core.priors import PriorError, Priors, apply_spec
 from calsvc.plugins import PluginLoadError, Registry, registry
 
 EMULATOR_REF = re.compile(r"^\$\{emulator:([A-Za-z0-9_.-]+)\}$")
@@ -156,7 +157,33 @@ class CellConfig(_Model):
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     measure: MeasureConfig = Field(default_factory=MeasureConfig)
     retries: RetryConfig = Field(default_factory=RetryConfig)
+    priors: dict[str, str] = Field(
+        default_factory=dict,
+        description='identification priors, NAME -> 1-sigma with a unit or "free", as `calsvc identify --prior`: '
+        'a group (lengths, angles, joint-offsets, markers, base) or a parameter / prefix (joint2.q0, joint6.); '
+        'e.g. {"joint-offsets": "2mrad", "markers": "1mm"}. Unset groups keep the defaults '
+        "(lengths 1mm, angles 2mrad, joint-offsets 5mrad, markers 5mm, base free)")
     sim: SimConfig | None = None
+
+    @field_validator("priors")
+    @classmethod
+    def _priors_parse(cls, value: dict[str, str]) -> dict[str, str]:
+        prior_set(value)
+        return value
+
+    def identify_priors(self) -> Priors:
+        """The priors this cell's identification uses."""
+        return prior_set(self.priors)
+
+
+def prior_set(specs: dict[str, str]) -> Priors:
+    priors = Priors()
+    try:
+        for name, value in specs.items():
+            priors = apply_spec(priors, f"{name}={value}")
+    except PriorError as exc:
+        raise ValueError(str(exc)) from None
+    return priors
 
 
 class Config(_Model):

@@ -330,7 +330,8 @@ class Daemon:
         primary = next(iter(cell.devices.instruments)) if cell.devices else None
         try:
             summary, out = identify_campaign(self.journal, row.id, cell.name, cell.safety, cell.source.urdf,
-                                             cell.results_dir, primary, request.loss, cell.source.origin)
+                                             cell.results_dir, primary, request.loss, cell.source.origin,
+                                             priors=cell.config.identify_priors())
         except (InsufficientData, ValueError) as exc:
             raise CellError("failed", f"identification: {exc}") from None
         self.journal.set_status(row.id, "done", "", result_dir=str(out), summary=summary)

@@ -340,3 +340,35 @@ def test_joint_sensor_readings_become_the_observation_joints(tmp_path: Path) -> 
         assert np.allclose(row[[1, 2]], sensed) and np.allclose(row[[0, 3, 4, 5]], controller[[0, 3, 4, 5]])
         # The world has gravity deflection: the sensed joints differ from the controller's.
         assert np.max(np.abs(row[[1, 2]] - controller[[1, 2]])) > 1e-6
+
+
+def test_a_robot_in_another_world_than_the_instrument_fails_with_the_reason(tmp_path: Path) -> None:
+    """A plugin author's mistake: the robot moves one simulated world, the tracker measures another whose
+    robot never moves (points within ~20 um). Identification must refuse it, not report `done`."""
+    poses = list(expand(RandomPlan(count=40, seed=3), SAFETY, "calibration"))
+    other = World(preset("motta", seed=2))
+    runner, journal, _ = make_runner(tmp_path, poses, identify=True, measure={"repeats": 1},
+                                     robot=lambda _w: SimRobot(SimRobot.Config(), world=other))
+    runner.start()
+    runner.join(30)
+    row = journal.campaign("c1")
+    assert row is not None and row.status == "failed"
+    assert "identification:" in row.reason and "not measuring this robot's markers" in row.reason
+
+
+def test_cell_priors_reach_the_identification(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown prior group"):
+        cell_config(priors={"wheels": "1mm"})
+    poses = list(expand(MottaPlan(), SAFETY, "calibration"))
+    runner, journal, _ = make_runner(tmp_path, poses, identify=True, measure={"repeats": 1},
+                                     priors={"joint-offsets": "1mrad", "joint6.": "0.2mm"})
+    runner.start()
+    runner.join(30)
+    row = journal.campaign("c1")
+    assert row is not None and row.status == "done", row.reason
+    import json
+
+    report = json.loads((Path(str(row.result_dir)) / "report.json").read_text())
+    assert report["priors"]["groups"]["joint-offsets"] == pytest.approx(1e-3)
+    q0 = [p for p in report["parameters"] if p["name"].endswith(".q0")]
+    assert q0 and all(p["prior_std"] == pytest.approx(1e-3) and p["std"] <= 1e-3 for p in q0)

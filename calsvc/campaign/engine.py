@@ -27,6 +27,7 @@ from calsvc.campaign.safety import Safety
 from calsvc.config import CellConfig
 from calsvc.core.frames import register
 from calsvc.core.identify import InsufficientData, calibrate
+from calsvc.core.priors import Priors
 from calsvc.core.stats import error_stats, position_errors
 from calsvc.errors import DeviceError, DeviceTimeout, LimitViolation, NotSupported
 from calsvc.plugins import Instrument, JointSensor, RobotDriver, merge_joints
@@ -414,7 +415,7 @@ class Runner:
         try:
             summary, out = identify_campaign(self.journal, self.campaign, self.cell, self.safety,
                                              self.source_urdf, self.results_dir, self.primary,
-                                             source=self.model_origin)
+                                             source=self.model_origin, priors=self.config.identify_priors())
         except (InsufficientData, ValueError) as exc:
             self._finish("failed", f"identification: {exc}")
             return
@@ -429,8 +430,12 @@ def _after(summary: dict[str, Any] | None) -> dict[str, Stats] | None:
 
 def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety, source_urdf: str,
                       results_dir: Path, instrument: str | None = None,
-                      loss: str = "linear", source: str = "") -> tuple[dict[str, Any], Path]:
-    """Identify from the journalled calibration poses, validate on the held-out ones, write the result dir."""
+                      loss: str = "linear", source: str = "", priors: Priors | None = None,
+                      ) -> tuple[dict[str, Any], Path]:
+    """Identify from the journalled calibration poses, validate on the held-out ones, write the result dir.
+
+    Degenerate data (markers that do not move with the robot, an implausible before error) raise
+    :class:`calsvc.core.identify.DegenerateData`, an InsufficientData: the campaign ends ``failed``."""
     from calsvc.core.identify import IdentifyOptions
     from calsvc.io.results import write_result_dir
 
@@ -440,7 +445,7 @@ def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety
     val = journal.observations(campaign, "validation", instrument)
     # The model's own chain: its limits (not the cell's tighter ones) bound the identifiability probe.
     result = calibrate(safety.nominal, cal, val, marker0=safety.markers,
-                       options=IdentifyOptions(loss=loss))  # type: ignore[arg-type]
+                       options=IdentifyOptions(loss=loss, priors=Priors() if priors is None else priors))  # type: ignore[arg-type]
     out = results_dir / cell / campaign
     labels = {p.idx: p.region for p in journal.poses(campaign)}
     write_result_dir(result, source_urdf, out, extra={"campaign": campaign, "cell": cell, "model_source": source},
