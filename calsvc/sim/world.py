@@ -6,15 +6,24 @@ Nothing outside ``calsvc.sim`` and the emulators may look at ``World.truth``: it
 calibration has to find.
 
 Physics of one pose: the servo brings the encoder to the commanded angle (quantised to the
-encoder resolution); the joint output differs from the encoder by a gravity-like deflection
-(compliance x gravity torque) and a repeatability jitter drawn on arrival; the tip pose is the
-true chain's forward kinematics of those output angles.
+encoder resolution); the joint output differs from the encoder by a gravity deflection
+(compliance x gravity torque), the reducer's cyclic transmission error (1x and 2x per
+revolution), backlash (half the dead band, against the direction the joint last moved) and a
+repeatability jitter drawn on arrival; the tip pose is the true chain's forward kinematics of
+those output angles, with the links grown by the arm's temperature rise (a first-order warm-up
+driven by the time the robot has spent moving). An instrument reports the marker's true position
+scaled by its scale error, displaced by a smooth distortion of its measurement volume (both
+fixed: they do not average away) and its random noise.
+
+None of this is built from the identification's error model (``calsvc.core.errormodel``): the
+truth is generated independently of what the calibration fits.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+import zlib
 from typing import Literal
 
 import numpy as np
@@ -47,6 +56,9 @@ class NoiseSpec(_Model):
     per_metre: float = Field(default=0.0, ge=0)
     angular_sigma: float = Field(default=0.0, ge=0)
     max_range: float = Field(default=float("inf"), gt=0)
+    scale_ppm: float = Field(default=0.0, description="scale error: positions reported x (1 + scale_ppm 1e-6)")
+    distortion: float = Field(default=0.0, ge=0, description="1 sigma (m) of a smooth, fixed distortion of the volume")
+    distortion_wavelength: float = Field(default=1.0, gt=0, description="m, wavelength of that distortion")
 
     def sigma_at(self, distance: float) -> float:
         return self.sigma + (self.per_metre * distance if self.kind == "distance" else 0.0)
@@ -74,6 +86,12 @@ class ErrorSpec(_Model):
     compliance: float = Field(default=0.0, ge=0, description="rad per N m of gravity torque")
     encoder_resolution: float = Field(default=0.0, ge=0, description="rad per encoder count")
     repeatability: float = Field(default=0.0, ge=0, description="1 sigma joint jitter on arrival, rad")
+    cyclic_1x: float = Field(default=0.0, ge=0, description="rad, 1 sigma amplitude of the once-per-revolution error")
+    cyclic_2x: float = Field(default=0.0, ge=0, description="rad, 1 sigma amplitude of the twice-per-revolution error")
+    backlash: float = Field(default=0.0, ge=0, description="rad, full dead band of each joint's transmission")
+    thermal_expansion: float = Field(default=0.0, ge=0, description="1/K, link growth per kelvin")
+    warmup_kelvin: float = Field(default=0.0, ge=0, description="K, steady-state temperature rise of the arm")
+    warmup_time: float = Field(default=1800.0, gt=0, description="s of robot motion for a 1/e approach to it")
 
 
 class WorldConfig(_Model):
@@ -129,6 +147,13 @@ class World:
             self.nominal_markers[name] = nominal
             self.markers[name] = nominal @ se3.exp6(err)
         self._gravity = _GravityModel(self.truth, self.config.payload) if self.config.errors.compliance else None
+        # A stream of its own, so adding realism terms leaves every other draw of a seed unchanged.
+        extra = np.random.default_rng([self.config.seed, 1])
+        self.transmission = _Transmission(chain, self.config.errors, extra)
+        self._distortions = {name: _Distortion(spec.noise, self.config.seed, name)
+                             for name, spec in self.instruments.items()}
+        self.motion_time = 0.0
+        self._thermal: tuple[float, SerialChain] = (0.0, self.truth)
         home = np.clip(np.zeros(chain.dof), chain.lower, chain.upper)
         self._start = home.copy()
         self._target = home.copy()
@@ -157,7 +182,10 @@ class World:
             now = time.monotonic()
             start = self._position(now)
             speeds = np.array([j.velocity for j in self.nominal.joints]) * self.config.speed_fraction
-            duration = float(np.max(np.abs(q - start) / speeds)) * self.config.time_scale
+            real_duration = float(np.max(np.abs(q - start) / speeds))
+            duration = real_duration * self.config.time_scale
+            self.motion_time += real_duration
+            self.transmission.moved(start, q)
             self._start, self._target = start, q.copy()
             self._t0, self._t1 = now, now + duration
             rep = self.config.errors.repeatability
@@ -202,17 +230,34 @@ class World:
 
     # --- what is physically true --------------------------------------------------------------
     def true_joints(self) -> np.ndarray:
-        """Joint output angles: encoder + gravity deflection + arrival jitter."""
+        """Joint output angles: encoder + transmission error + backlash + gravity deflection + jitter."""
         q = self.encoder_joints()
         with self.lock:
-            q = q + (self._jitter if not self.moving() else 0.0)
+            q = q + self.transmission.error(q) + (self._jitter if not self.moving() else 0.0)
         if self._gravity is not None:
             with self.lock:
                 q = q + self.config.errors.compliance * self._gravity.torques(q)
         return q
 
+    def temperature_rise(self) -> float:
+        """K above the cold arm: a first-order warm-up driven by the time spent moving."""
+        e = self.config.errors
+        return float(e.warmup_kelvin * (1.0 - np.exp(-self.motion_time / e.warmup_time)))
+
+    def true_chain(self) -> SerialChain:
+        """The true chain at the arm's present temperature (links grown by alpha x dT)."""
+        growth = self.config.errors.thermal_expansion * self.temperature_rise()
+        with self.lock:
+            if abs(growth - self._thermal[0]) > 1e-9:
+                placements = np.array([j.placement for j in self.truth.joints])
+                placements[:, :3, 3] *= 1.0 + growth
+                tip = self.truth.tip.copy()
+                tip[:3, 3] *= 1.0 + growth
+                self._thermal = (growth, self.truth.with_placements(placements, tip))
+            return self._thermal[1]
+
     def tip_in_world(self) -> np.ndarray:
-        return self.base @ self.truth.fk(self.true_joints())
+        return self.base @ self.true_chain().fk(self.true_joints())
 
     def marker_in_world(self, marker: str) -> np.ndarray:
         pose: np.ndarray = self.tip_in_world() @ self.markers[marker]
@@ -223,13 +268,18 @@ class World:
         pose: np.ndarray = se3.inverse(self.instrument_poses[instrument]) @ self.marker_in_world(marker)
         return pose
 
+    def systematic_reading(self, instrument: str, p: np.ndarray) -> np.ndarray:
+        """What the instrument reports for a true position p (its frame), before random noise."""
+        noise = self.instruments[instrument].noise
+        return (1.0 + noise.scale_ppm * 1e-6) * p + self._distortions[instrument](p)
+
     def measure(self, instrument: str, marker: str) -> tuple[np.ndarray, float]:
         """A noisy position of a marker in the instrument's frame and its 1-sigma uncertainty."""
         t = self.true_measurement(instrument, marker)
         noise = self.instruments[instrument].noise
         sigma = noise.sigma_at(float(np.linalg.norm(t[:3, 3])))
         with self.lock:
-            p = t[:3, 3] + self.rng.normal(0, sigma, 3)
+            p = self.systematic_reading(instrument, t[:3, 3]) + self.rng.normal(0, sigma, 3)
         return p, sigma
 
     def measure_pose(self, instrument: str, marker: str) -> tuple[np.ndarray, float, float]:
@@ -241,7 +291,7 @@ class World:
             dp = self.rng.normal(0, sigma, 3)
             dr = self.rng.normal(0, noise.angular_sigma, 3)
         out = t.copy()
-        out[:3, 3] += dp
+        out[:3, 3] = self.systematic_reading(instrument, out[:3, 3]) + dp
         out[:3, :3] = se3.exp3(dr) @ out[:3, :3]
         return out, sigma, noise.angular_sigma
 
@@ -251,7 +301,7 @@ class World:
 
     def visible(self, instrument: str, marker: str, link_radius: float = 0.06) -> bool:
         """Line of sight from the instrument to the marker, the robot's links as capsules."""
-        origins = self.base[:3, :3] @ self.truth.joint_origins(self.true_joints())[0].T + self.base[:3, 3:4]
+        origins = self.base[:3, :3] @ self.true_chain().joint_origins(self.true_joints())[0].T + self.base[:3, 3:4]
         eye = self.instrument_poses[instrument][:3, 3]
         target = self.marker_in_world(marker)[:3, 3]
         pts = origins.T
@@ -296,3 +346,58 @@ class _GravityModel:
 
     def torques(self, q: np.ndarray) -> np.ndarray:
         return np.asarray(pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, dtype=float)))
+
+
+class _Transmission:
+    """Each joint's reducer: cyclic error at 1x and 2x per revolution of the joint, and backlash.
+
+    Amplitudes are |N(0, sigma)| per joint with uniform phases; backlash puts the output half the
+    dead band behind the direction the joint last moved (nothing before its first move).
+    Prismatic joints have neither.
+    """
+
+    def __init__(self, chain: SerialChain, spec: ErrorSpec, rng: np.random.Generator) -> None:
+        n = chain.dof
+        self.revolute = np.array([j.kind == "revolute" for j in chain.joints], dtype=float)
+        self.a1 = np.abs(rng.normal(0, spec.cyclic_1x, n)) * self.revolute if spec.cyclic_1x else np.zeros(n)
+        self.a2 = np.abs(rng.normal(0, spec.cyclic_2x, n)) * self.revolute if spec.cyclic_2x else np.zeros(n)
+        self.phi1 = rng.uniform(0, 2 * np.pi, n)
+        self.phi2 = rng.uniform(0, 2 * np.pi, n)
+        self.half_band = 0.5 * spec.backlash * self.revolute
+        self.direction = np.zeros(n)
+
+    def moved(self, start: np.ndarray, target: np.ndarray) -> None:
+        step = np.sign(np.where(np.abs(target - start) > 1e-9, target - start, 0.0))
+        self.direction = np.where(step != 0, step, self.direction)
+
+    def error(self, q: np.ndarray) -> np.ndarray:
+        cyclic = self.a1 * np.sin(q + self.phi1) + self.a2 * np.sin(2 * q + self.phi2)
+        out: np.ndarray = cyclic - self.half_band * self.direction
+        return out
+
+
+class _Distortion:
+    """A smooth, fixed displacement field over an instrument's volume: a sum of random plane waves.
+
+    Six waves with random directions, phases and displacement directions at the given wavelength;
+    the displacement has ``distortion`` RMS per axis over a volume of several wavelengths.
+    """
+
+    WAVES = 6
+
+    def __init__(self, noise: NoiseSpec, seed: int, instrument: str) -> None:
+        rng = np.random.default_rng([seed, 2, zlib.crc32(instrument.encode())])
+        k = rng.normal(size=(self.WAVES, 3))
+        self.k = 2 * np.pi / noise.distortion_wavelength * k / np.linalg.norm(k, axis=1, keepdims=True)
+        self.phase = rng.uniform(0, 2 * np.pi, self.WAVES)
+        # Each wave's sine has RMS 1/sqrt(2) over the volume: scale the amplitudes so that every
+        # axis has `distortion` RMS (the waves' cross terms average out).
+        amplitude = rng.normal(size=(self.WAVES, 3))
+        self.amplitude = amplitude * noise.distortion * np.sqrt(2.0) / np.linalg.norm(amplitude, axis=0)
+        self.zero = noise.distortion == 0
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        if self.zero:
+            return np.zeros(3)
+        out: np.ndarray = np.sin(self.k @ p + self.phase) @ self.amplitude
+        return out
