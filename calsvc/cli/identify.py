@@ -1,46 +1,99 @@
-"""``calsvc identify`` and ``calsvc sphere-fit``."""
+"""``calsvc identify`` and ``calsvc sphere-fit``.
+
+Heavy modules (the identification core, scipy, pinocchio) are imported when a command runs, so
+``--help`` is quick.
+"""
 
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
+import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from calsvc.cli.main import UsageError, busy
-from calsvc.core.frames import fit_sphere
-from calsvc.core.identify import IdentifyOptions, InsufficientData, calibrate
-from calsvc.io.models import load_model
-from calsvc.io.observations import InputError, read_csv
-from calsvc.io.results import write_result_dir
-from calsvc.report.errors import read_regions
+from calsvc.io.units import UNITS_HELP, Units, parse_units
+
+IDENTIFY_DESCRIPTION = """\
+Identify a robot's real kinematics from measurements.
+
+Observation CSV, one row per marker per pose:
+  pose,q1,...,qN,marker,x,y,z[,qx,qy,qz,qw][,sigma][,region]
+  pose     integer pose id
+  q1..qN   joint readings in chain order (or columns named by the robot's joint names, any order):
+           radians for revolute joints, metres for prismatic ones
+  marker   marker name (one row per marker seen in that pose)
+  x,y,z    measured position in the instrument frame, metres
+  qx..qw   measured orientation (unit quaternion) for full-pose instruments
+  sigma    the row's 1-sigma position uncertainty, metres (else --sigma)
+  region   optional label carried into the error report
+Other units: --units mm,deg. Unknown columns are ignored with a warning.
+
+Parameter groups for --fix / --free: base, markers, joints, joint-offsets (every <joint>.q0),
+joint-translations (<joint>.t*), joint-rotations (<joint>.r*), a joint's name (all its parameters),
+a marker's name, or parameter names / glob patterns as listed in report.json (e.g. 'joint_2.*').
+"""
+
+GROUPS = ("base", "markers", "joints", "joint-offsets", "joint-translations", "joint-rotations")
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("identify", help="identify a calibrated model from an observation CSV")
+    p = sub.add_parser("identify", help="identify a calibrated model from an observation CSV",
+                       description=IDENTIFY_DESCRIPTION)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--robot", help="a bundled robot (see `calsvc robots`)")
     src.add_argument("--urdf", type=Path, help="the nominal robot URDF")
     src.add_argument("--table", type=Path, help="a YAML DH / modified-DH / Hayati link table")
     p.add_argument("--tip", help="the frame the markers hang from (required with --urdf)")
-    p.add_argument("--observations", type=Path, required=True, help="calibration CSV")
-    p.add_argument("--validation", type=Path, help="held-out CSV for verification")
+    p.add_argument("--observations", type=Path, required=True, help="calibration CSV (columns above)")
+    p.add_argument("--validation", type=Path, help="held-out CSV for verification (same columns)")
+    p.add_argument("--units", help=UNITS_HELP)
     p.add_argument("--marker", action="append", default=[], metavar="NAME=X,Y,Z",
                    help="a marker's nominal offset in the tip frame, metres (default: the tip origin)")
+    p.add_argument("--base", metavar="X,Y,Z,QX,QY,QZ,QW",
+                   help="a known robot base pose in the instrument frame (metres, unit quaternion), held fixed "
+                        "(default: registered from the data and identified)")
+    p.add_argument("--fix", action="append", default=[], metavar="LIST",
+                   help="comma-separated parameters or groups held at their nominal value (groups above)")
+    p.add_argument("--free", action="append", default=[], metavar="LIST",
+                   help="comma-separated robot parameters or groups that alone may be identified; the base and "
+                        "markers are still fitted unless --base / --fix (default: all)")
     p.add_argument("--out", type=Path, required=True, help="result directory (cell.urdf, robot.urdf, report.json)")
     p.add_argument("--loss", choices=["linear", "soft_l1", "huber"], default="linear",
-                   help="robust loss against outliers (default: linear)")
+                   help="robust loss against outliers")
     p.add_argument("--sigma", type=float, default=50e-6,
-                   help="position 1-sigma in metres for rows without a sigma column (default 5e-5)")
+                   help="position 1-sigma in metres for rows without a sigma column")
+    p.add_argument("--max-iterations", type=int, default=100, help="Levenberg-Marquardt iteration limit")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=run_identify)
 
-    s = sub.add_parser("sphere-fit", help="centre of a flange/SMR from points measured over reorientations")
-    s.add_argument("points", type=Path, help="CSV with columns x,y,z (metres), one point per row")
-    s.add_argument("--json", action="store_true")
+    s = sub.add_parser("sphere-fit", help="centre of a flange/SMR from points measured over reorientations",
+                       description="Fit a sphere to points measured while the robot turns about one point "
+                                   "(a flange or an SMR on the tool).\n\nCSV: columns x,y,z, one point per "
+                                   "row, metres (or --units mm); other columns are ignored with a warning.")
+    s.add_argument("points", type=Path, help="CSV with columns x,y,z")
+    s.add_argument("--units", help="m or mm (default: m; a file that looks like mm is refused)")
+    s.add_argument("--json", action="store_true", help="print centre, radius, rms and points as JSON")
     s.set_defaults(func=run_sphere_fit)
+
+
+def warn(command: str) -> Any:
+    def emit(message: str) -> None:
+        print(f"calsvc {command}: warning: {message}", file=sys.stderr)
+    return emit
+
+
+def units_option(text: str | None) -> Units:
+    try:
+        return parse_units(text)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def parse_markers(specs: list[str]) -> dict[str, np.ndarray]:
@@ -51,35 +104,112 @@ def parse_markers(specs: list[str]) -> dict[str, np.ndarray]:
             values = [float(v) for v in xyz.split(",")]
         except ValueError:
             values = []
-        if not sep or not name or len(values) != 3:
+        if not sep or not name or len(values) != 3 or not all(math.isfinite(v) for v in values):
             raise UsageError(f"--marker {spec!r}: expected NAME=X,Y,Z in metres, e.g. smr1=0,0,0.05")
         out[name] = np.array(values)
     return out
 
 
+def parse_base(text: str) -> np.ndarray:
+    """--base X,Y,Z,QX,QY,QZ,QW as a 4x4 transform (the quaternion is normalised if within 1e-3 of unit)."""
+    from calsvc.core import se3
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 7 or not all(math.isfinite(v) for v in values):
+        raise UsageError(f"--base {text!r}: expected X,Y,Z,QX,QY,QZ,QW (metres, unit quaternion)")
+    quat = np.array(values[3:])
+    if abs(float(np.linalg.norm(quat)) - 1.0) > 1e-3:
+        raise UsageError(f"--base {text!r}: the quaternion QX,QY,QZ,QW is not of unit length")
+    return se3.transform(se3.quat_to_matrix(quat / np.linalg.norm(quat)), np.array(values[:3]))
+
+
+def expand_parameters(specs: Sequence[str], names: Sequence[str], joints: Sequence[str],
+                      markers: Sequence[str], option: str) -> tuple[str, ...]:
+    """Exact parameter names for comma-separated groups, names or glob patterns (see GROUPS)."""
+    out: list[str] = []
+    for spec in specs:
+        for item in (s.strip() for s in spec.split(",")):
+            if not item:
+                continue
+            if item == "base":
+                pattern = ["base.*"]
+            elif item == "markers":
+                pattern = ["marker.*"]
+            elif item == "joints":
+                pattern = [f"{j}.*" for j in joints]
+            elif item == "joint-offsets":
+                pattern = [f"{j}.q0" for j in joints]
+            elif item == "joint-translations":
+                pattern = [f"{j}.t*" for j in joints]
+            elif item == "joint-rotations":
+                pattern = [f"{j}.r*" for j in joints]
+            elif item in joints:
+                pattern = [f"{item}.*"]
+            elif item in markers:
+                pattern = [f"marker.{item}.*"]
+            else:
+                pattern = [item]
+            hits = [n for n in names if any(fnmatch.fnmatchcase(n, p) for p in pattern)]
+            if not hits:
+                raise UsageError(f"{option} {item!r}: no such parameter or group; groups are {', '.join(GROUPS)}, "
+                                 f"a joint ({', '.join(joints)}), a marker, or names like {names[6]}")
+            out += [n for n in hits if n not in out]
+    return tuple(out)
+
+
 def run_identify(args: argparse.Namespace) -> int:
-    source = load_model(robot=args.robot, urdf=args.urdf, tip=args.tip, table=args.table)
+    from calsvc.core.errormodel import ErrorModel
+    from calsvc.core.identify import IdentifyOptions, InsufficientData, calibrate
+    from calsvc.io.models import load_model
+    from calsvc.io.observations import InputError, read_csv
+    from calsvc.io.results import write_result_dir
+    from calsvc.report.errors import read_regions
+
+    if not (math.isfinite(args.sigma) and args.sigma > 0):
+        raise UsageError(f"--sigma {args.sigma:g}: must be a positive number of metres, e.g. 5e-5")
+    if args.max_iterations < 1:
+        raise UsageError(f"--max-iterations {args.max_iterations}: must be at least 1")
+    units = units_option(args.units)
+    base0 = parse_base(args.base) if args.base else None
     markers = parse_markers(args.marker)
-    cal = read_csv(args.observations, source.chain.dof)
-    val = read_csv(args.validation, source.chain.dof) if args.validation else None
+    source = load_model(robot=args.robot, urdf=args.urdf, tip=args.tip, table=args.table)
+    chain = source.chain
+    cal = read_csv(args.observations, chain=chain, units=units, warn=warn("identify"))
+    val = read_csv(args.validation, chain=chain, units=units, warn=warn("identify")) if args.validation else None
     unknown = set(markers) - set(cal.markers)
     if unknown:
         raise UsageError(f"--marker names {sorted(unknown)} that {args.observations} does not contain")
     if val is not None and set(val.markers) - set(cal.markers):
         raise InputError(f"{args.validation}: markers {sorted(set(val.markers) - set(cal.markers))} "
                          f"are not in {args.observations}")
-    options = IdentifyOptions(loss=args.loss, default_sigma=args.sigma)
+    names = ErrorModel(chain, cal.markers, full_pose=cal.full_pose).names
+    fixed = expand_parameters(args.fix, names, chain.joint_names, cal.markers, "--fix")
+    free = expand_parameters(args.free, names, chain.joint_names, cal.markers, "--free") if args.free else None
+    if free is not None:
+        # --free limits the robot's parameters; the base (unless --base) and the markers are still
+        # fitted unless --fix names them.
+        free = (*free, *[n for n in names if n.startswith(("base.", "marker.")) and n not in free])
+    options = IdentifyOptions(loss=args.loss, default_sigma=args.sigma, max_iterations=args.max_iterations,
+                              fit_base=base0 is None, fixed=fixed, free=free)
     try:
-        with busy(f"identifying {source.chain.name} from {cal.n_poses} poses", quiet=args.json):
-            result = calibrate(source.chain, cal, val, marker0=markers, options=options)
+        with busy(f"identifying {chain.name} from {cal.n_poses} poses", quiet=args.json):
+            result = calibrate(chain, cal, val, marker0=markers, base0=base0, options=options)
     except InsufficientData as exc:
         raise InputError(f"{args.observations}: {exc}") from exc
     regions = {"calibration": read_regions(args.observations)}
     if args.validation:
         regions["validation"] = read_regions(args.validation)
-    out = write_result_dir(result, source.urdf, args.out, extra={"model_source": source.origin},
-                           observations=(cal, val), regions=regions)
-    report = result.report()
+    extra: dict[str, Any] = {"model_source": source.origin,
+                             "options": {"units": {"length": units.length or "m", "angle": units.angle or "rad"},
+                                         "base_fixed": base0 is not None, "fixed": list(fixed),
+                                         "free": None if free is None else list(free),
+                                         "max_iterations": args.max_iterations, "loss": args.loss,
+                                         "sigma": args.sigma}}
+    out = write_result_dir(result, source.urdf, args.out, extra=extra, observations=(cal, val), regions=regions)
+    report = result.report() | extra
     if args.json:
         json.dump(report | {"results": str(out)}, sys.stdout, indent=2)
         print()
@@ -110,24 +240,62 @@ def print_summary(report: dict, out: Path) -> None:  # type: ignore[type-arg]
         console.print(f"[yellow]warning:[/] {w}")
 
 
-def run_sphere_fit(args: argparse.Namespace) -> int:
+def read_points(path: Path, units: Units, command: str) -> np.ndarray:
+    """x,y,z points (metres) from a CSV; other columns named in a warning; mm refused unless declared."""
     import csv
 
+    from calsvc.io.observations import InputError
+    from calsvc.io.units import looks_like_mm, unit_message
+
     try:
-        rows = list(csv.DictReader(args.points.read_text().splitlines()))
+        rows = list(csv.reader(path.read_text().splitlines()))
     except OSError as exc:
-        raise InputError(f"{args.points}: cannot read: {exc.strerror or exc}") from exc
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a CSV text file (not UTF-8)") from None
+    if not rows:
+        raise InputError(f"{path}:1: empty file; expected a header x,y,z")
+    head = [c.strip() for c in rows[0]]
+    missing = [c for c in ("x", "y", "z") if c not in head]
+    if missing:
+        raise InputError(f"{path}:1: missing column(s) {','.join(missing)}; need x,y,z")
+    extra = [c for c in head if c not in ("x", "y", "z", "id", "pose")]
+    if extra:
+        warn(command)(f"{path}: ignoring unknown column(s) {', '.join(repr(c) for c in extra)}")
+    idx = [head.index(c) for c in ("x", "y", "z")]
     pts = []
-    for lineno, row in enumerate(rows, start=2):
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
         try:
-            pts.append([float(row["x"]), float(row["y"]), float(row["z"])])
-        except (KeyError, TypeError, ValueError):
-            raise InputError(f"{args.points}:{lineno}: need numeric columns x,y,z") from None
+            values = [float(row[i]) for i in idx]
+        except (IndexError, ValueError):
+            raise InputError(f"{path}:{lineno}: need numeric columns x,y,z") from None
+        if not all(math.isfinite(v) for v in values):
+            raise InputError(f"{path}:{lineno}: x,y,z must be finite")
+        pts.append(values)
+    arr = np.array(pts, dtype=float).reshape(-1, 3)
+    median = looks_like_mm(arr) if units.length is None else None
+    if median is not None:
+        raise InputError(f"{path}: " + unit_message([f"points x,y,z look like millimetres (median distance "
+                                                     f"{median:.1f})"]))
+    return arr * units.length_scale
+
+
+def run_sphere_fit(args: argparse.Namespace) -> int:
+    from calsvc.core.frames import fit_sphere
+    from calsvc.io.observations import InputError
+
+    units = units_option(args.units)
+    if units.angle is not None:
+        raise UsageError("--units: sphere-fit reads lengths only (m or mm)")
+    pts = read_points(args.points, units, "sphere-fit")
     try:
-        sphere = fit_sphere(np.array(pts))
+        sphere = fit_sphere(pts)
     except ValueError as exc:
         raise InputError(f"{args.points}: {exc}") from exc
-    result = {"centre": sphere.centre.tolist(), "radius": sphere.radius, "rms": sphere.rms, "points": len(pts)}
+    result = {"centre": sphere.centre.tolist(), "radius": sphere.radius, "rms": sphere.rms, "points": len(pts),
+              "units": "m"}
     if args.json:
         print(json.dumps(result))
     else:

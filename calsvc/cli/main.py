@@ -1,5 +1,10 @@
 """``calsvc`` entry point: one sub-module per command group, each with ``register(subparsers)``.
 
+Only the chosen command's module is imported (numpy, scipy, pinocchio and zenoh are loaded by the
+commands that need them), so ``calsvc --version`` and ``calsvc CMD --help`` start quickly.
+``COMMANDS`` names every command, its module and its one-line help, so ``calsvc --help`` lists them
+all without importing any; ``tests/test_cli_startup.py`` checks it agrees with the modules.
+
 Every command exits 0 on success, 2 on bad input (one line on stderr, no traceback), 1 on a
 failure at run time.
 """
@@ -14,6 +19,25 @@ from typing import Any
 
 from calsvc import __version__
 
+COMMANDS: dict[str, tuple[str, str]] = {
+    "identify": ("calsvc.cli.identify", "identify a calibrated model from an observation CSV"),
+    "sphere-fit": ("calsvc.cli.identify", "centre of a flange/SMR from points measured over reorientations"),
+    "robots": ("calsvc.cli.models", "list the bundled robot models"),
+    "urdf": ("calsvc.cli.models", "print a bundled robot (or a YAML table) as URDF"),
+    "plugins": ("calsvc.cli.plugins", "list installed robot, instrument and emulator plugins"),
+    "emulate": ("calsvc.cli.emulate", "run device emulators on one simulated cell until Ctrl-C"),
+    "serve": ("calsvc.cli.service", "run the calibration daemon"),
+    "schema": ("calsvc.cli.service", "write the JSON Schemas of every zenoh payload"),
+    "status": ("calsvc.cli.service", "state of a running daemon's cells"),
+    "campaign": ("calsvc.cli.service", "start, watch, list, export, pause, resume or abort campaigns"),
+    "demo": ("calsvc.cli.service", "the whole job on emulated devices: ABB IRB2000 + ROMER (default), or an "
+             "ENSTA cell (UR10e / Panda + OptiTrack)"),
+    "report": ("calsvc.cli.report", "HTML report (with PNG figures) of a calibration result directory"),
+    "design": ("calsvc.cli.design", "choose calibration poses (D-optimal / O1-O5) and predict the accuracy"),
+    "compensate": ("calsvc.cli.compensate", "corrected joint / filtered Cartesian targets from a calibrated model"),
+    "regional": ("calsvc.cli.regional", "non-parametric regional calibration: per-region TCP offsets"),
+}
+
 COMMAND_MODULES = [
     "calsvc.cli.identify",
     "calsvc.cli.models",
@@ -25,6 +49,7 @@ COMMAND_MODULES = [
     "calsvc.cli.compensate",
     "calsvc.cli.regional",
 ]
+"""Every command module. One whose commands are not in ``COMMANDS`` is imported eagerly (slow but correct)."""
 
 
 def busy(message: str, quiet: bool = False) -> Any:
@@ -43,26 +68,80 @@ class UsageError(Exception):
     """Bad input: printed as one line, exit status 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="calsvc", description="Robot calibration service")
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions keep their layout; an option's help ends with its default unless it names one already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or default is None or default is False or default == [] or default is argparse.SUPPRESS
+                or not action.option_strings or isinstance(action, argparse._VersionAction)):
+            return action.help
+        return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
+
+
+def _register(sub: argparse._SubParsersAction, module_name: str) -> bool:  # type: ignore[type-arg]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name == module_name:
+            return False
+        raise
+    module.register(sub)
+    return True
+
+
+def _apply_formatter(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = HelpFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in set(action.choices.values()):
+                _apply_formatter(child)
+
+
+def _chosen(argv: Sequence[str]) -> str | None:
+    """The command word: the first argument that is not an option (the top level has no valued options)."""
+    for arg in argv:
+        if arg == "--":
+            return None
+        if not arg.startswith("-"):
+            return arg
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None, everything: bool = False) -> argparse.ArgumentParser:
+    """The parser; only the module of the command in ``argv`` is imported (all of them with ``everything``)."""
+    parser = argparse.ArgumentParser(prog="calsvc", description="Robot calibration service",
+                                     formatter_class=HelpFormatter)
     parser.add_argument("--version", action="version", version=f"calsvc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
-            raise
-        module.register(sub)
+    chosen = _chosen(sys.argv[1:] if argv is None else argv)
+    listed = {module for module, _ in COMMANDS.values()}
+    wanted = set(COMMAND_MODULES) - listed
+    if everything:
+        wanted |= listed
+    elif chosen in COMMANDS:
+        wanted.add(COMMANDS[chosen][0])
+    for name in [*COMMAND_MODULES, *sorted(listed - set(COMMAND_MODULES))]:
+        if name in wanted:
+            _register(sub, name)
+    for command, (_, helptext) in COMMANDS.items():
+        if command not in sub.choices:
+            # A placeholder for the listing; choosing it imports the real parser (see above).
+            sub.add_parser(command, help=helptext, add_help=False)
+    _apply_formatter(parser)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
     from calsvc.io.observations import InputError
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        # The command's module could not be imported (an optional part not installed).
+        print(f"calsvc {args.command}: error: this command is not available in this installation", file=sys.stderr)
+        return 2
     try:
         code = args.func(args)
     except (UsageError, InputError) as exc:

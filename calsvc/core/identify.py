@@ -20,7 +20,6 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from calsvc.core import se3
 from calsvc.core.chain import SerialChain
@@ -209,6 +208,8 @@ def _solve(problem: _Problem, options: IdentifyOptions) -> Fit:
         return Fit(problem.x0.copy(), 0, float(0.5 * np.sum(problem.residuals(z0) ** 2)), True, "nothing to fit")
     if options.loss == "linear":
         return _levenberg_marquardt(problem, z0, options.max_iterations)
+    from scipy.optimize import least_squares  # robust losses only: scipy.optimize is slow to import
+
     sol = least_squares(
         problem.residuals, z0, jac=problem.jacobian, method="trf", loss=options.loss,
         f_scale=options.robust_scale, x_scale="jac", xtol=1e-10, ftol=1e-10, gtol=1e-10,

@@ -12,7 +12,6 @@ import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 
 import numpy as np
-import pinocchio as pin
 
 from calsvc.core import se3
 from calsvc.core.chain import Joint, SerialChain
@@ -24,6 +23,8 @@ class UrdfError(ValueError):
 
 
 def chain_from_urdf(xml: str, tip: str, name: str | None = None) -> SerialChain:
+    import pinocchio as pin  # slow to import: only for reading a URDF
+
     try:
         model = pin.buildModelFromXML(xml)
     except Exception as exc:  # pinocchio raises plain RuntimeError/ValueError

@@ -1,18 +1,23 @@
 """The observation CSV contract: ``pose,q1,...,qN,marker,x,y,z[,qx,qy,qz,qw][,sigma]``.
 
-Joints in radians in chain order, positions in metres in the instrument's frame, one row per
-marker per pose. Every problem is reported as ``InputError`` naming the file, the line and the fix.
+Joints in radians (prismatic: metres) in chain order, or columns named by the robot's joint names
+in any order; positions in metres in the instrument's frame, one row per marker per pose; other
+units declared with :class:`calsvc.io.units.Units`.
+Every problem is reported as ``InputError`` naming the file, the line and the fix.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from calsvc.core.chain import SerialChain
 from calsvc.core.observations import Observations
+from calsvc.io.units import Units, joint_unit_problems, looks_like_mm, unit_message
 
 
 class InputError(ValueError):
@@ -28,8 +33,47 @@ def header(dof: int, full_pose: bool = False, sigma: bool = False) -> list[str]:
     return cols
 
 
-def read_csv(path: Path | str, dof: int | None = None) -> Observations:
+KNOWN_COLUMNS = ("pose", "marker", "x", "y", "z", "qx", "qy", "qz", "qw", "sigma", "region", "set")
+"""Columns other than the joints that the observation file (and its readers) use."""
+
+
+def joint_columns(head: list[str], dof: int | None, joint_names: Sequence[str] | None, path: Path,
+                  what: str = "joint") -> list[str]:
+    """The header's joint columns in chain order: q1..qN, or the URDF's joint names in any order."""
+    numbered = [c for c in head if len(c) > 1 and c[0] == "q" and c[1:].isdigit()]
+    named = [c for c in head if joint_names is not None and c in joint_names]
+    if numbered and named:
+        raise InputError(f"{path}:1: {what} columns mix q1..qN ({','.join(numbered)}) and joint names "
+                         f"({','.join(named)}); use one or the other")
+    if named:
+        assert joint_names is not None
+        missing = [n for n in joint_names if n not in named]
+        if missing:
+            raise InputError(f"{path}:1: joint column(s) {','.join(missing)} missing; by name the file needs every "
+                             f"joint of the robot: {','.join(joint_names)}")
+        return list(joint_names)
+    n = len(numbered)
+    if n == 0 or sorted(numbered, key=lambda c: int(c[1:])) != [f"q{i + 1}" for i in range(n)]:
+        names = f" or the robot's joint names ({','.join(joint_names)})" if joint_names else ""
+        raise InputError(f"{path}:1: {what} columns must be q1..qN{names}, found {','.join(numbered) or 'none'}")
+    if dof is not None and n != dof:
+        raise InputError(f"{path}:1: the file has {n} joint columns (q1..q{n}) but the robot has {dof} joints")
+    return [f"q{i + 1}" for i in range(n)]
+
+
+def read_csv(path: Path | str, dof: int | None = None, chain: SerialChain | None = None,
+             units: Units | None = None, warn: Callable[[str], None] | None = None) -> Observations:
+    """Observations from the CSV contract.
+
+    With ``chain`` the joint columns may be the chain's joint names (any order) instead of
+    q1..qN, prismatic joints count as lengths, and joint limits sharpen the degrees check.
+    ``units`` declares mm / deg files (converted to m / rad); without it every value that looks
+    like mm or deg is named in one ``InputError``. Unknown columns are passed to ``warn``.
+    """
     path = Path(path)
+    units = units or Units()
+    if chain is not None:
+        dof = chain.dof
     try:
         text = path.read_text()
     except OSError as exc:
@@ -41,21 +85,20 @@ def read_csv(path: Path | str, dof: int | None = None) -> Observations:
     if not rows or not any(cell.strip() for cell in rows[0]):
         raise InputError(f"{path}:1: empty file; expected a header 'pose,q1,...,qN,marker,x,y,z'")
     head = [c.strip() for c in rows[0]]
-    joints = [c for c in head if len(c) > 1 and c[0] == "q" and c[1:].isdigit()]
-    n = len(joints)
     for required in ("pose", "marker", "x", "y", "z"):
         if required not in head:
             raise InputError(
                 f"{path}:1: missing column '{required}'; the header must be pose,q1,...,qN,marker,x,y,z"
             )
-    if n == 0 or joints != [f"q{i + 1}" for i in range(n)]:
-        raise InputError(f"{path}:1: joint columns must be q1..qN in order, found {joints or 'none'}")
-    if dof is not None and n != dof:
-        raise InputError(f"{path}:1: the file has {n} joint columns (q1..q{n}) but the robot has {dof} joints")
+    joints = joint_columns(head, dof, None if chain is None else chain.joint_names, path)
+    n = len(joints)
     quat_cols = ["qx", "qy", "qz", "qw"]
     full = all(c in head for c in quat_cols)
     if any(c in head for c in quat_cols) and not full:
         raise InputError(f"{path}:1: full-pose rows need all of qx,qy,qz,qw")
+    unknown = [c for c in head if c not in joints and c not in KNOWN_COLUMNS]
+    if unknown and warn is not None:
+        warn(f"{path}: ignoring unknown column(s) {', '.join(repr(c) for c in unknown)}")
     idx = {c: head.index(c) for c in head}
     numeric = [*joints, "x", "y", "z"] + (quat_cols if full else []) + (["sigma"] if "sigma" in head else [])
     pose_ids: list[int] = []
@@ -92,17 +135,19 @@ def read_csv(path: Path | str, dof: int | None = None) -> Observations:
     pos = arr[:, n : n + 3]
     quat = arr[:, n + 3 : n + 7] if full else None
     sigma = arr[:, -1] if "sigma" in head else None
-    median = float(np.median(np.linalg.norm(pos, axis=1)))
-    if median > 30.0:
-        raise InputError(
-            f"{path}: positions look like millimetres (median distance {median:.1f}); "
-            "the file must hold metres: divide x, y, z by 1000"
-        )
-    if np.max(np.abs(q)) > 4 * np.pi:
-        line = int(np.argmax(np.max(np.abs(q), axis=1))) + 2
-        raise InputError(
-            f"{path}:{line}: joint values up to {np.max(np.abs(q)):.1f} look like degrees; the file must hold radians"
-        )
+    prismatic = [False] * n if chain is None else [j.kind == "prismatic" for j in chain.joints]
+    problems: list[str] = []
+    median = looks_like_mm(pos) if units.length is None else None
+    if median is not None:
+        problems.append(f"positions x,y,z look like millimetres (median distance {median:.1f})")
+    problems += joint_unit_problems(q, joints, prismatic, None if chain is None else list(chain.lower),
+                                    None if chain is None else list(chain.upper), units)
+    if problems:
+        raise InputError(f"{path}: " + unit_message(problems))
+    pos = pos * units.length_scale
+    q = q * units.joint_scale(prismatic)
+    if sigma is not None:
+        sigma = sigma * units.length_scale
     if quat is not None:
         norms = np.linalg.norm(quat, axis=1)
         bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-3)
