@@ -26,7 +26,6 @@ import numpy as np
 
 from calsvc.core import ik, se3
 from calsvc.core.chain import SerialChain
-from calsvc.core.ik import pose_error, solve_pose
 from calsvc.core.se3 import Array
 
 
@@ -45,13 +44,34 @@ class CompensationModel:
     deflection: Callable[[Array], Array] | None = None
     """Joint deflections (P, N) at commanded joints (P, N), e.g. a compliant calibration's
     ``lambda q: model.deflection(x, q)``: the real joints are ``q + deflection(q)``."""
+    kinematics: ik.Kinematics | None = None
+    """The real robot's tool poses (B, 4, 4) and Jacobians (B, 6, N) at real joint values (B, N),
+    e.g. a model with non-geometric terms; default: ``calibrated`` with ``tool``."""
+
+    def real_kinematics(self) -> ik.Kinematics:
+        """Batched tool pose and Jacobian of the real robot at real joint values (see ``kinematics``)."""
+        return self.kinematics if self.kinematics is not None else ik.chain_kinematics(self.calibrated, self.tool)
+
+    def real_tools(self, q: Array) -> Array:
+        """Where the real robot puts the tool (P, 4, 4) when commanded to joints q (P, N)."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        if self.deflection is not None:
+            q = q + self.deflection(q)
+        return self.real_kinematics()(q)[0]
+
+    def commands_for(self, q_real: Array) -> Array:
+        """Commanded joints (P, N) whose deflected values are ``q_real`` (P, N)."""
+        q_real = np.atleast_2d(np.asarray(q_real, dtype=float))
+        if self.deflection is None:
+            return q_real
+        q = q_real.copy()
+        for _ in range(5):
+            q = q_real - self.deflection(q)
+        return q
 
     def real_tool(self, q: Array) -> Array:
         """Where the real robot puts the tool (4, 4) when commanded to joints q (N,)."""
-        q = np.asarray(q, dtype=float)
-        if self.deflection is not None:
-            q = q + self.deflection(q[None, :])[0]
-        result: Array = self.calibrated.fk(q) @ self.tool
+        result: Array = self.real_tools(np.asarray(q, dtype=float)[None, :])[0]
         return result
 
     def command_for(self, q_real: Array, iterations: int = 5) -> Array:
@@ -78,6 +98,9 @@ class Compensated:
     residual: Array
     """(P,) predicted position error (m) at the desired targets after compensation."""
     converged: np.ndarray
+    seed_index: np.ndarray | None = None
+    """(P,) which start each IK answer came from: 0 is the target's own seed (or the first shared
+    start configuration); higher values are other start configurations, then nearest solved targets."""
 
 
 def to_base(model: CompensationModel, targets: Array, frame: str = "base") -> Array:
@@ -95,54 +118,45 @@ def to_base(model: CompensationModel, targets: Array, frame: str = "base") -> Ar
     return out
 
 
-def _seed_list(chain: SerialChain, seeds: Array | None) -> Array:
+def _seeds(chain: SerialChain, seeds: Array | None, n: int) -> tuple[Array | None, Array]:
+    """(one seed per target or None, shared start configurations tried for the rest)."""
+    spread = ik.spread_seeds(chain.lower, chain.upper)
     if seeds is None:
-        mid = 0.5 * (np.maximum(chain.lower, -np.pi) + np.minimum(chain.upper, np.pi))
-        return mid[None, :]
-    return np.atleast_2d(np.asarray(seeds, dtype=float))
+        return None, spread
+    arr = np.atleast_2d(np.asarray(seeds, dtype=float))
+    if len(arr) == n:
+        return arr, spread
+    return None, np.vstack([arr, spread])
 
 
-def _ik(chain: SerialChain, target: Array, seeds: Array, tool: Array) -> tuple[Array, float, bool]:
-    """Best IK over the seeds: (q, position error, converged)."""
-    best: tuple[Array, float, bool] | None = None
-    for seed in seeds:
-        if target.shape == (3,):
-            r = ik.solve_position(chain, target, seed, offset=tool[:3, 3], tol=1e-9)
-            cand = (r.q, r.error, r.converged)
-        else:
-            pr = solve_pose(chain, target, seed, tool)
-            cand = (pr.q, pr.position_error + 0.5 * pr.rotation_error, pr.converged)
-        if best is None or cand[1] < best[1]:
-            best = cand
-        if cand[2]:
-            break
-    assert best is not None
-    return best
+def _solve(kin: ik.Kinematics, chain: SerialChain, targets: Array, own: Array | None, shared: Array
+           ) -> ik.BatchIKResult:
+    if targets.ndim == 2:
+        return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, tol=1e-9)
+    return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, tol=1e-9, rot_tol=1e-9)
+
+
+def _position(t: Array) -> Array:
+    out: Array = t[:, :3, 3] if t.ndim == 3 else t
+    return out
 
 
 def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | None = None) -> Compensated:
     """Joint targets from IK on the calibrated model for desired tool poses/positions (base frame).
 
-    Each target is solved from ``seeds`` (one per target, or a few shared), and from the previous
-    target's solution first, so a program's path keeps its configuration.
+    All targets are solved at once (:func:`calsvc.core.ik.solve_multistart`): from ``seeds`` (one
+    per target: the configuration to stay in), else from a few shared start configurations, then
+    from the solution of the nearest solved target. ``Compensated.seed_index`` says which start
+    each answer came from (0: the target's own seed, or the first shared one).
     """
     t = np.asarray(targets, dtype=float)
-    seeds_arr = _seed_list(model.calibrated, seeds)
     n = t.shape[0]
-    q_out = np.zeros((n, model.calibrated.dof))
-    residual = np.zeros(n)
-    ok = np.zeros(n, dtype=bool)
-    previous: Array | None = None
-    for i in range(n):
-        own = seeds_arr[i] if len(seeds_arr) == n else None
-        tries = [s for s in (own, previous) if s is not None] + list(seeds_arr if len(seeds_arr) != n else [])
-        q, _, conv = _ik(model.calibrated, t[i], np.array(tries), model.tool)
-        previous = q
-        q = model.command_for(q)
-        q_out[i], ok[i] = q, conv
-        reached = model.real_tool(q)
-        residual[i] = float(np.linalg.norm(reached[:3, 3] - (t[i] if t[i].shape == (3,) else t[i][:3, 3])))
-    return Compensated(q_out, t, residual, ok)
+    own, shared = _seeds(model.calibrated, seeds, n)
+    res = _solve(model.real_kinematics(), model.calibrated, t, own, shared)
+    q = model.commands_for(res.q)
+    reached = model.real_tools(q)
+    residual = np.linalg.norm(reached[:, :3, 3] - _position(t), axis=1)
+    return Compensated(q, t, residual, res.converged, res.seed_index)
 
 
 def filtered_targets(
@@ -152,46 +166,43 @@ def filtered_targets(
 
     Returns the filtered targets, the joint values the controller's nominal IK gives for them (what
     the robot will do), and the remaining predicted error (m) of the real robot at the desired point.
+    Every target is iterated at once; one stops when its error is below ``tol``.
     """
     d = np.asarray(desired, dtype=float)
-    seeds_arr = _seed_list(model.nominal, seeds)
     n = d.shape[0]
+    own, shared = _seeds(model.nominal, seeds, n)
+    nominal_kin = ik.chain_kinematics(model.nominal, model.controller_tool)
     sent = d.copy()
-    q_out = np.zeros((n, model.nominal.dof))
-    residual = np.zeros(n)
-    ok = np.zeros(n, dtype=bool)
-    ctool = model.controller_tool
-    previous: Array | None = None
-    for i in range(n):
-        own = seeds_arr[i] if len(seeds_arr) == n else None
-        tries = np.array([s for s in (own, previous) if s is not None]
-                         + list(seeds_arr if len(seeds_arr) != n else []))
-        target = d[i].copy()
-        q = tries[0]
-        err = np.inf
-        for _ in range(iterations):
-            q, _, _ = _ik(model.nominal, target, np.vstack([q[None, :], tries]), ctool)
-            reached = model.real_tool(q)
-            if d[i].shape == (3,):
-                delta = d[i] - reached[:3, 3]
-                target = target + delta
-                err = float(np.linalg.norm(delta))
-            else:
-                e = pose_error(reached, d[i])
-                target = target.copy()
-                target[:3, 3] += e[:3]
-                target[:3, :3] = se3.exp3(e[3:]) @ target[:3, :3]
-                err = float(np.linalg.norm(e[:3]) + 0.5 * np.linalg.norm(e[3:]))
-            if err < tol:
-                break
-        q, _, _ = _ik(model.nominal, target, np.vstack([q[None, :], tries]), ctool)
-        reached = model.real_tool(q)
-        want = d[i] if d[i].shape == (3,) else d[i][:3, 3]
-        residual[i] = float(np.linalg.norm(reached[:3, 3] - want))
-        ok[i] = residual[i] < max(tol, 1e-6)
-        sent[i], q_out[i] = target, q
-        previous = q
-    return Compensated(q_out, sent, residual, ok)
+    first = _solve(nominal_kin, model.nominal, sent, own, shared)
+    q, seed_index = first.q, first.seed_index
+    active = np.arange(n)
+    for _ in range(iterations):
+        if active.size == 0:
+            break
+        reached = model.real_tools(q[active])
+        want = d[active]
+        if d.ndim == 2:
+            delta = want - reached[:, :3, 3]
+            sent[active] = sent[active] + delta
+            err = np.linalg.norm(delta, axis=1)
+        else:
+            dp = want[:, :3, 3] - reached[:, :3, 3]
+            dw = se3.log3(want[:, :3, :3] @ reached[:, :3, :3].transpose(0, 2, 1))
+            step = sent[active].copy()
+            step[:, :3, 3] += dp
+            step[:, :3, :3] = se3.exp3(dw) @ step[:, :3, :3]
+            sent[active] = step
+            err = np.linalg.norm(dp, axis=1) + 0.5 * np.linalg.norm(dw, axis=1)
+        active = active[err >= tol]
+        if active.size == 0:
+            break
+        again = _solve(nominal_kin, model.nominal, sent[active], q[active], shared)
+        q[active] = again.q
+    final = _solve(nominal_kin, model.nominal, sent, q, shared)
+    q = final.q
+    residual = np.linalg.norm(model.real_tools(q)[:, :3, 3] - _position(d), axis=1)
+    ok = residual < max(tol, 1e-6)
+    return Compensated(q, sent, residual, ok, seed_index)
 
 
 def apply_region_offsets(targets: Array, offsets: Array) -> Array:

@@ -5,13 +5,17 @@
   close to the seed, so the seed chooses the wrist attitude.
 - :func:`solve_pose` brings a tool frame to a full target pose (position and orientation);
   :func:`solve_pose_from` tries several seeds in turn.
+- :func:`solve_batch` / :func:`solve_multistart` solve many targets at once (damped least squares
+  on stacked Jacobians) on any batched forward kinematics (:data:`Kinematics`), e.g.
+  :func:`chain_kinematics`.
 
 Steps are projected onto the joint limits, so a returned solution is always within them.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -191,3 +195,230 @@ def solve_pose_from(chain: SerialChain, target: Array, seeds: list[Array] | tupl
         if result.converged:
             return result
     return None
+
+
+# --- batched inverse kinematics ------------------------------------------------------------------
+
+Kinematics = Callable[[Array], tuple[Array, Array]]
+"""Joint values (B, N) -> tool poses (B, 4, 4) and geometric Jacobians (B, 6, N) in the base frame.
+
+Jacobian rows are the tool point's linear velocity and the angular velocity. Any model fits
+(a chain with a tool, a model with non-geometric terms): :func:`solve_batch` only calls it."""
+
+
+def chain_kinematics(chain: SerialChain, tool: Array | None = None) -> Kinematics:
+    """Batched forward kinematics and Jacobian of ``chain`` with ``tool`` (tip -> tool, 4 x 4).
+
+    Written as a few (B*3, 3) x (3, 3) products per joint (Rodrigues for the joint motion), so a
+    batch of 10,000 joint vectors costs milliseconds.
+    """
+    t_tool = chain.tip @ (np.eye(4) if tool is None else np.asarray(tool, dtype=float))
+    prepared = []
+    for joint in chain.joints:
+        k = se3.skew(joint.axis)
+        prepared.append((joint.placement[:3, :3].copy(), joint.placement[:3, 3].copy(), k,
+                         k @ k, joint.axis.copy(), joint.kind == "revolute"))
+    r_tool, p_tool = t_tool[:3, :3].copy(), t_tool[:3, 3].copy()
+    n = chain.dof
+
+    def kinematics(q: Array) -> tuple[Array, Array]:
+        q = np.asarray(q, dtype=float).reshape(-1, n)
+        b = q.shape[0]
+        rot = np.broadcast_to(np.eye(3), (b, 3, 3)).copy()
+        pos = np.zeros((b, 3))
+        axes = np.empty((b, n, 3))
+        origins = np.empty((b, n, 3))
+        revolute = np.zeros(n, dtype=bool)
+        for j, (rp, tp, k, kk, axis, is_rev) in enumerate(prepared):
+            flat = rot.reshape(b * 3, 3)
+            pos = pos + (flat @ tp).reshape(b, 3)
+            rot = (flat @ rp).reshape(b, 3, 3)
+            flat = rot.reshape(b * 3, 3)
+            axes[:, j] = (flat @ axis).reshape(b, 3)
+            origins[:, j] = pos
+            revolute[j] = is_rev
+            if is_rev:
+                s = np.sin(q[:, j])[:, None, None]
+                c = np.cos(q[:, j])[:, None, None]
+                rot = rot + s * (flat @ k).reshape(b, 3, 3) + (1.0 - c) * (flat @ kk).reshape(b, 3, 3)
+            else:
+                pos = pos + q[:, j, None] * axes[:, j]
+        flat = rot.reshape(b * 3, 3)
+        pos = pos + (flat @ p_tool).reshape(b, 3)
+        rot = (flat @ r_tool).reshape(b, 3, 3)
+        pose = np.zeros((b, 4, 4))
+        pose[:, :3, :3] = rot
+        pose[:, :3, 3] = pos
+        pose[:, 3, 3] = 1.0
+        jac = np.zeros((b, 6, n))
+        lin = np.where(revolute[None, :, None], np.cross(axes, pos[:, None, :] - origins), axes)
+        jac[:, :3] = lin.transpose(0, 2, 1)
+        jac[:, 3:] = np.where(revolute[None, :, None], axes, 0.0).transpose(0, 2, 1)
+        return pose, jac
+
+    return kinematics
+
+
+@dataclass(frozen=True)
+class BatchIKResult:
+    q: Array
+    """(P, N) joint values, within the limits."""
+    position_error: Array
+    """(P,) m"""
+    rotation_error: Array
+    """(P,) rad (zero for position targets)"""
+    iterations: np.ndarray
+    converged: np.ndarray
+    seed_index: np.ndarray
+    """(P,) which seed the answer came from (0: the first / the target's own)."""
+
+
+def solve_batch(
+    kinematics: Kinematics,
+    targets: Array,
+    seeds: Array,
+    lower: Array,
+    upper: Array,
+    tol: float = 1e-9,
+    rot_tol: float = 1e-9,
+    length_scale: float = 0.5,
+    damping: float = 0.05,
+    max_iterations: int = 100,
+) -> BatchIKResult:
+    """Damped least squares for every target at once: position targets (P, 3) or poses (P, 4, 4).
+
+    ``seeds`` is (P, N), one start per target. Each iteration evaluates ``kinematics`` on the
+    targets still running and solves their 3 x 3 (or 6 x 6) damped systems as one stack; a target
+    stops when it converges or stops improving (held off by a limit or out of reach).
+    """
+    t = np.asarray(targets, dtype=float)
+    full = t.ndim == 3
+    lo, hi = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    q = np.clip(np.array(seeds, dtype=float), lo, hi)
+    p_count = q.shape[0]
+    m = 6 if full else 3
+    weight = np.array([1.0, 1.0, 1.0, length_scale, length_scale, length_scale])[:m]
+    pe = np.full(p_count, np.inf)
+    re = np.zeros(p_count)
+    iterations = np.zeros(p_count, dtype=int)
+    converged = np.zeros(p_count, dtype=bool)
+    history = np.full((p_count, 11), np.inf)
+    active = np.arange(p_count)
+    for it in range(1, max_iterations + 2):
+        if active.size == 0:
+            break
+        pose, jac = kinematics(q[active])
+        ta = t[active]
+        if full:
+            e = np.concatenate([ta[:, :3, 3] - pose[:, :3, 3],
+                                se3.log3(ta[:, :3, :3] @ pose[:, :3, :3].transpose(0, 2, 1))], axis=1)
+        else:
+            e = ta - pose[:, :3, 3]
+        pe[active] = np.linalg.norm(e[:, :3], axis=1)
+        re[active] = np.linalg.norm(e[:, 3:], axis=1) if full else 0.0
+        iterations[active] = it
+        done = (pe[active] < tol) & (re[active] < rot_tol)
+        converged[active] = done
+        ew = e * weight
+        norm = np.linalg.norm(ew, axis=1)
+        history[active] = np.roll(history[active], -1, axis=1)
+        history[active, -1] = norm
+        stalled = (it > 12) & (history[active, -1] > 0.5 * history[active, 0])
+        keep = ~done & ~stalled
+        if it > max_iterations:
+            break
+        active, ew, norm, jac = active[keep], ew[keep], norm[keep], jac[keep][:, :m]
+        if active.size == 0:
+            break
+        jw = jac * weight[None, :, None]
+        lam = damping**2 * np.minimum(1.0, norm)
+        a = jw @ jw.transpose(0, 2, 1) + lam[:, None, None] * np.eye(m)
+        step = (jw.transpose(0, 2, 1) @ np.linalg.solve(a, ew[:, :, None]))[:, :, 0]
+        q[active] = np.clip(q[active] + step, lo, hi)
+    return BatchIKResult(q, pe, re, iterations, converged, np.zeros(p_count, dtype=int))
+
+
+def solve_multistart(
+    kinematics: Kinematics,
+    targets: Array,
+    seeds: Array,
+    lower: Array,
+    upper: Array,
+    own: Array | None = None,
+    **options: float,
+) -> BatchIKResult:
+    """:func:`solve_batch` from each target's ``own`` seed (P, N) if given, then from each of the
+    shared ``seeds`` (S, N) in turn for the targets not yet converged, then from the solution of
+    the nearest converged target (twice); the best answer per target is kept (lowest error)."""
+    t = np.asarray(targets, dtype=float)
+    shared = np.atleast_2d(np.asarray(seeds, dtype=float))
+    n_t = t.shape[0]
+    starts: list[Array] = ([] if own is None else [np.asarray(own, dtype=float)])
+    starts += [np.broadcast_to(s, (n_t, shared.shape[1])) for s in shared]
+    best: BatchIKResult | None = None
+    todo = np.arange(n_t)
+    for k, start in enumerate([*starts, None, None]):
+        if todo.size == 0:
+            break
+        if start is None:
+            if best is None or not best.converged.any():
+                break
+            start = best.q[_nearest(_points(t), np.flatnonzero(best.converged), todo)]
+            sub = start
+        else:
+            sub = start[todo]
+        res = solve_batch(kinematics, t[todo], sub, lower, upper, **options)  # type: ignore[arg-type]
+        if best is None:
+            best = replace(res, seed_index=np.full(n_t, k))
+            todo = np.flatnonzero(~best.converged)
+            continue
+        better = res.converged | (res.position_error + res.rotation_error
+                                  < best.position_error[todo] + best.rotation_error[todo])
+        better &= ~best.converged[todo]
+        idx = todo[better]
+        best = BatchIKResult(
+            _put(best.q, idx, res.q[better]), _put(best.position_error, idx, res.position_error[better]),
+            _put(best.rotation_error, idx, res.rotation_error[better]),
+            _put(best.iterations, idx, res.iterations[better]), _put(best.converged, idx, res.converged[better]),
+            _put(best.seed_index, idx, np.full(idx.size, k)),
+        )
+        todo = np.flatnonzero(~best.converged)
+    assert best is not None
+    return best
+
+
+def spread_seeds(lower: Array, upper: Array, count: int = 12) -> Array:
+    """``count`` start configurations: the middle of the range (capped at +-pi), the middle +-1/4 of
+    the span, then a fixed quasi-random spread (the same every run)."""
+    lo, hi = np.maximum(lower, -np.pi), np.minimum(upper, np.pi)
+    mid, span = 0.5 * (lo + hi), hi - lo
+    out = [mid, mid + 0.25 * span, mid - 0.25 * span]
+    n = len(mid)
+    # Halton-like: golden-ratio multiples per joint, shifted per joint.
+    phi = (np.sqrt(5.0) - 1.0) / 2.0
+    for k in range(1, max(count - 2, 1)):
+        frac = np.mod(k * phi * (1.0 + np.arange(n) * np.sqrt(2.0)) + 0.5, 1.0)
+        out.append(lo + (0.1 + 0.8 * frac) * span)
+    return np.array(out[:count])
+
+
+def _points(targets: Array) -> Array:
+    out: Array = targets[:, :3, 3] if targets.ndim == 3 else targets
+    return out
+
+
+def _nearest(points: Array, pool: np.ndarray, query: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """For each ``query`` index the ``pool`` index of the nearest point (brute force in chunks)."""
+    out = np.empty(query.size, dtype=int)
+    ref = points[pool]
+    ref2 = np.sum(ref**2, axis=1)
+    for s in range(0, query.size, chunk):
+        d = ref2[None, :] - 2.0 * points[query[s:s + chunk]] @ ref.T
+        out[s:s + chunk] = pool[np.argmin(d, axis=1)]
+    return out
+
+
+def _put(arr: np.ndarray, idx: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = arr.copy()
+    out[idx] = values
+    return out
