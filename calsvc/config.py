@@ -145,6 +145,22 @@ class SimConfig(_Model):
     deterministic_noise: bool = Field(
         default=True, description="reseed the world's noise per (campaign seed, pose, repeat) so that a "
         "resumed campaign measures exactly what an uninterrupted one would")
+    instruments: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="instruments placed in the world besides the preset's (or replacing "
+        "one of its names): NAME -> {pose = {xyz, rpy}, noise = {kind, sigma, per_metre, angular_sigma, "
+        "max_range}, line_of_sight}, metres and radians (calsvc.sim.world.InstrumentSpec)")
+
+    def world_config(self) -> Any:
+        """The cell's WorldConfig: the preset, this seed and time scale, the placed instruments.
+
+        Raises pydantic's ValidationError for a bad placed instrument (the config check names it)."""
+        from calsvc.sim.cells import preset
+        from calsvc.sim.world import InstrumentSpec
+
+        config = preset(self.preset, seed=self.seed, time_scale=self.time_scale)
+        for name, spec in self.instruments.items():
+            config.instruments[name] = InstrumentSpec.model_validate(spec)
+        return config
 
 
 class CellConfig(_Model):
@@ -225,6 +241,13 @@ def _check_cell(reg: Registry, name: str, cell: CellConfig) -> str | None:
                 reg.get("emulator", emu)
             except PluginLoadError as exc:
                 return f"{_loc(loc + ('sim', 'emulators', emu))}: {exc}"
+        from calsvc.sim.world import InstrumentSpec
+
+        for inst_name, spec in cell.sim.instruments.items():
+            try:
+                InstrumentSpec.model_validate(spec)
+            except ValidationError as exc:
+                return _first_error(exc, loc + ("sim", "instruments", inst_name))
     try:
         chain = load_cell_model(cell).chain
     except ValueError as exc:
@@ -284,7 +307,72 @@ def parse_config(data: dict[str, Any], source: str = "calsvc.toml", reg: Registr
         problem = _check_cell(reg, name, cell)
         if problem:
             raise ConfigError(f"{source}: {problem}")
+    problem = _bind_sim(config)
+    if problem:
+        raise ConfigError(f"{source}: {problem}")
     return config
+
+
+def sim_world_name(name: str, cell: CellConfig) -> str | None:
+    """The name under which cell ``name``'s simulated world is shared (None without a sim section)."""
+    return None if cell.sim is None else (cell.sim.world or name)
+
+
+def _bind_sim(config: Config) -> str | None:
+    """Bind every ``sim`` robot and instrument to a world that exists, filling in the defaults.
+
+    In a cell with a ``[sim]`` section, a ``sim`` device without ``world`` drives that cell's world,
+    and a ``sim`` instrument without ``instrument`` measures with the world's only instrument. A
+    world no cell creates, an instrument the world lacks, a world simulating another robot than the
+    cell's model: each is refused here, naming what exists, never left to make a meaningless run.
+    """
+    owners: dict[str, str] = {}
+    world_configs: dict[str, Any] = {}
+    for name, cell in config.cells.items():
+        world = sim_world_name(name, cell)
+        if world is None or cell.sim is None:
+            continue
+        if world in owners:
+            return (f"cells.{name}.sim.world: {world!r} is already the world of cells.{owners[world]} "
+                    "(two cells cannot share one simulated robot)")
+        owners[world] = name
+        world_configs[world] = cell.sim.world_config()
+    known = ", ".join(sorted(owners)) or "none: add a [cells.<name>.sim] section"
+    for name, cell in config.cells.items():
+        own = sim_world_name(name, cell)
+        tables: list[tuple[str, tuple[int | str, ...], dict[str, Any]]] = [("robot", ("robot",), cell.robot)]
+        tables += [("instrument", ("instruments", i), t) for i, t in enumerate(cell.instruments)]
+        for kind, where, table in tables:
+            if table.get("driver") != "sim":
+                continue
+            loc = ("cells", name) + where
+            world = table.get("world", own)
+            if world is None:
+                return (f"{_loc(loc)}: a sim {kind} needs a simulated world: add [cells.{name}.sim] "
+                        f"or name one with world = NAME (known: {known})")
+            if world not in world_configs:
+                return f"{_loc(loc + ('world',))}: no simulated world {world!r} (known: {known})"
+            wc = world_configs[world]
+            if kind == "robot" and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
+                return (f"{_loc(loc + ('world',))}: world {world!r} simulates an {wc.robot}, but the cell's "
+                        f"model is {cell.model.robot}")
+            if kind == "instrument":
+                instruments = sorted(wc.instruments)
+                chosen = table.get("instrument")
+                if chosen is None and len(instruments) != 1:
+                    return (f"{_loc(loc + ('instrument',))}: world {world!r} has instruments "
+                            f"{', '.join(instruments)}: name one")
+                if chosen is not None and chosen not in wc.instruments:
+                    return (f"{_loc(loc + ('instrument',))}: world {world!r} has no instrument {chosen!r} "
+                            f"(instruments: {', '.join(instruments)}; place one with "
+                            f"[cells.{name}.sim.instruments.{chosen}])")
+                table.setdefault("instrument", instruments[0])
+            table.setdefault("world", world)
+        wc = world_configs.get(own) if own is not None else None
+        if wc is not None and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
+            return (f"cells.{name}.sim.preset: preset {cell.sim.preset!r} simulates an {wc.robot}, "  # type: ignore[union-attr]
+                    f"but the cell's model is {cell.model.robot}")
+    return None
 
 
 def load_config(path: Path | str, reg: Registry | None = None) -> Config:

@@ -8,6 +8,11 @@ lazily, so one plugin that fails to import is reported and does not break the ot
 - ``calsvc.robots``       name -> RobotDriver class
 - ``calsvc.instruments``  name -> Instrument class
 - ``calsvc.emulators``    name -> Emulator class (serves a device's wire protocol on a sim world)
+
+A plugin's sans-I/O codec raises :class:`CodecError` (or its :class:`FramingError` and
+:class:`ChecksumError`) on bad bytes; they are ``calsvc_protocols.errors``, re-exported here so a
+plugin needs nothing but calsvc. Helpers for emulators and drivers are in ``calsvc.transport``,
+for tests in ``calsvc.testing`` (docs/plugin-authors.md).
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from importlib.metadata import EntryPoint, entry_points
 from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol, runtime_checkable
 
 import numpy as np
+from calsvc_protocols.errors import ChecksumError, FramingError
+from calsvc_protocols.errors import ProtocolError as CodecError
 from pydantic import BaseModel, ConfigDict
 
 from calsvc.errors import LimitViolation
@@ -26,6 +33,10 @@ from calsvc.errors import LimitViolation
 if TYPE_CHECKING:
     from calsvc.core.chain import SerialChain
     from calsvc.sim.world import World
+
+__all__ = ["ChecksumError", "CodecError", "DeviceInfo", "Emulator", "FramingError", "Instrument", "InstrumentStatus",
+           "JointSensor", "Measurement", "PluginConfig", "PluginLoadError", "Pose", "Registry", "RobotDriver",
+           "RobotStatus", "check_joint_target", "merge_joints", "registry", "split_address"]
 
 GROUPS = {"robot": "calsvc.robots", "instrument": "calsvc.instruments", "emulator": "calsvc.emulators"}
 
@@ -160,8 +171,13 @@ def merge_joints(controller: np.ndarray, indices: Sequence[int], readings: np.nd
     return q
 
 
+@runtime_checkable
 class Emulator(Protocol):
-    """Serves one device's wire protocol on a simulated world until stopped."""
+    """Serves one device's wire protocol on a simulated world until stopped.
+
+    A class may declare ``default_cell: ClassVar[str]``, the ``calsvc.sim.cells`` preset
+    ``calsvc emulate NAME`` builds its world from when no ``--cell`` is given.
+    """
 
     name: ClassVar[str]
 

@@ -70,7 +70,7 @@ def test_relative_paths_are_relative_to_the_file(tmp_path: Path) -> None:
     path = tmp_path / "calsvc.toml"
     path.write_text('[service]\nstate_dir = "state"\n[cells.c]\nrobot = {driver = "sim"}\n'
                     'instruments = [{driver = "sim"}]\nmodel = {urdf = "cell/robot.urdf", tip = "tool0"}\n'
-                    "[cells.c.safety.joint_limits_deg]\n1 = [-90, 90]\n")
+                    "[cells.c.safety.joint_limits_deg]\n1 = [-90, 90]\n[cells.c.sim]\npreset = \"irb120\"\n")
     config = load_config(path)
     assert config.service.state_dir == tmp_path / "state"
     assert config.cells["c"].model.urdf == tmp_path / "cell" / "robot.urdf"

@@ -72,12 +72,10 @@ class CellRuntime:
             self.device_names.append(("instrument", str(table["driver"]), name))
         if self.config.sim is not None:
             from calsvc.sim import World, worlds
-            from calsvc.sim.cells import preset
 
             sim = self.config.sim
             try:
-                self.world = worlds.put(sim.world or self.name,
-                                        World(preset(sim.preset, seed=sim.seed, time_scale=sim.time_scale)))
+                self.world = worlds.put(sim.world or self.name, World(sim.world_config()))
                 for emu_name, options in sim.emulators.items():
                     emulator = self.reg.get("emulator", emu_name)(self.world, **options)
                     self._addresses[emu_name] = emulator.start()

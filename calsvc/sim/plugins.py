@@ -1,7 +1,9 @@
 """The ``sim`` robot and instrument: no wire protocol, straight onto a simulated world.
 
 Like python-can's virtual bus, they are the quickest way to try a campaign on any bundled or URDF
-robot. Worlds are shared by name within a process (``calsvc.sim.worlds``).
+robot. Worlds are shared by name within a process (``calsvc.sim.worlds``); in a daemon cell with a
+``[cells.<name>.sim]`` section, ``world`` (and a single-instrument world's ``instrument``) default
+to that cell's world, filled in by ``calsvc.config``. An unknown world or instrument is refused.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from collections.abc import Sequence
 from typing import ClassVar, Literal
 
 import numpy as np
+from pydantic import Field
 
 from calsvc.errors import DeviceTimeout, NotConnected, NotSupported, Unreachable
 from calsvc.plugins import (
@@ -28,7 +31,15 @@ from calsvc.sim.world import World
 
 class SimRobotConfig(PluginConfig):
     driver: Literal["sim"] = "sim"
-    world: str = "default"
+    world: str | None = Field(default=None, description="the simulated world driven (default: the cell's own)")
+
+
+def _world(name: str | None, world: World | None) -> World:
+    if world is not None:
+        return world
+    if name is None:
+        raise worlds.UnknownWorld("(none given: set world = NAME)", worlds.names())
+    return worlds.get(name)
 
 
 class SimRobot:
@@ -36,7 +47,7 @@ class SimRobot:
 
     def __init__(self, config: SimRobotConfig, world: World | None = None) -> None:
         self.config = config
-        self.world = world or worlds.get(config.world)
+        self.world = _world(config.world, world)
         self.info = DeviceInfo("calsvc", f"simulated {self.world.nominal.name}")
         self.connected = False
 
@@ -84,10 +95,24 @@ class SimRobot:
 
 class SimInstrumentConfig(PluginConfig):
     driver: Literal["sim"] = "sim"
-    world: str = "default"
-    instrument: str = "default"
-    full_pose: bool = False
-    line_of_sight: bool = False
+    world: str | None = Field(default=None, description="the simulated world measured (default: the cell's own)")
+    instrument: str | None = Field(default=None, description="the world's instrument measuring "
+                                   "(default: the world's only one)")
+    full_pose: bool = Field(default=False, description="measure full marker poses, not positions")
+    line_of_sight: bool | None = Field(default=None, description="leave out markers the robot hides "
+                                       "(default: the world instrument's own line_of_sight)")
+
+
+def pick_instrument(world: World, name: str | None) -> str:
+    """``name`` if the world has it, the world's only instrument for None; ValueError otherwise."""
+    known = sorted(world.instruments)
+    if name is None:
+        if len(known) == 1:
+            return known[0]
+        raise ValueError(f"the world has instruments {', '.join(known)}: name one (instrument = NAME)")
+    if name not in world.instruments:
+        raise ValueError(f"the world has no instrument {name!r} (instruments: {', '.join(known)})")
+    return name
 
 
 class SimInstrument:
@@ -95,8 +120,11 @@ class SimInstrument:
 
     def __init__(self, config: SimInstrumentConfig, world: World | None = None) -> None:
         self.config = config
-        self.world = world or worlds.get(config.world)
-        self.info = DeviceInfo("calsvc", "simulated instrument")
+        self.world = _world(config.world, world)
+        self.instrument = pick_instrument(self.world, config.instrument)
+        spec = self.world.instruments[self.instrument]
+        self.line_of_sight = spec.line_of_sight if config.line_of_sight is None else config.line_of_sight
+        self.info = DeviceInfo("calsvc", f"simulated instrument {self.instrument}")
         self.connected = False
 
     def connect(self) -> None:
@@ -109,13 +137,17 @@ class SimInstrument:
         if not self.connected:
             raise NotConnected("sim instrument is not connected")
         names = list(markers) if markers is not None else list(self.world.markers)
+        unknown = [n for n in names if n not in self.world.markers]
+        if unknown:
+            raise NotSupported(f"no marker {', '.join(map(repr, unknown))} in the simulated world "
+                               f"(markers: {', '.join(self.world.markers)})")
         out = []
         now = time.time()
-        inst = self.config.instrument
+        inst = self.instrument
         for name in names:
             if not self.world.in_range(inst, name):
                 raise Unreachable(f"marker {name!r} is out of the instrument's range")
-            if self.config.line_of_sight and not self.world.visible(inst, name):
+            if self.line_of_sight and not self.world.visible(inst, name):
                 continue
             if self.config.full_pose:
                 t, sigma, ang = self.world.measure_pose(inst, name)

@@ -55,6 +55,7 @@ class NoiseSpec(_Model):
 class InstrumentSpec(_Model):
     pose: PoseSpec = PoseSpec()
     noise: NoiseSpec = NoiseSpec()
+    line_of_sight: bool = Field(default=False, description="the robot's links can hide a marker from it")
 
 
 class MarkerSpec(_Model):
@@ -220,8 +221,17 @@ class World:
 
     def true_measurement(self, instrument: str, marker: str) -> np.ndarray:
         """The marker's true pose (4x4) in the instrument's frame."""
+        self.check_names(instrument, marker)
         pose: np.ndarray = se3.inverse(self.instrument_poses[instrument]) @ self.marker_in_world(marker)
         return pose
+
+    def check_names(self, instrument: str, marker: str | None = None) -> None:
+        """UnknownName (a ValueError listing the world's names) for an instrument or marker it lacks."""
+        if instrument not in self.instruments:
+            raise UnknownName(f"no instrument {instrument!r} in this world "
+                              f"(instruments: {', '.join(self.instruments)})")
+        if marker is not None and marker not in self.markers:
+            raise UnknownName(f"no marker {marker!r} in this world (markers: {', '.join(self.markers)})")
 
     def measure(self, instrument: str, marker: str) -> tuple[np.ndarray, float]:
         """A noisy position of a marker in the instrument's frame and its 1-sigma uncertainty."""
@@ -251,12 +261,17 @@ class World:
 
     def visible(self, instrument: str, marker: str, link_radius: float = 0.06) -> bool:
         """Line of sight from the instrument to the marker, the robot's links as capsules."""
+        self.check_names(instrument, marker)
         origins = self.base[:3, :3] @ self.truth.joint_origins(self.true_joints())[0].T + self.base[:3, 3:4]
         eye = self.instrument_poses[instrument][:3, 3]
         target = self.marker_in_world(marker)[:3, 3]
         pts = origins.T
         # The last segments (wrist to flange) carry the marker: they cannot hide it.
         return all(_segment_distance(eye, target, a, b) >= link_radius for a, b in zip(pts[:-3], pts[1:-2], strict=True))
+
+
+class UnknownName(ValueError):
+    """An instrument or marker name the world does not have."""
 
 
 def _segment_distance(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray) -> float:
