@@ -8,14 +8,16 @@ from collections import Counter
 from collections.abc import Callable
 
 
-def flip_one_byte(data: bytes, rng: random.Random, lo: int = 0, hi: int | None = None) -> bytes:
-    """``data`` with one byte in ``data[lo:hi]`` changed to another printable ASCII byte."""
+def flip_one_byte(data: bytes, rng: random.Random, lo: int = 0, hi: int | None = None,
+                  avoid: bytes = b"") -> bytes:
+    """``data`` with one byte in ``data[lo:hi]`` changed to another printable ASCII byte, never one
+    of ``avoid`` (a protocol's delimiters, so the damage stays inside one frame)."""
     hi = len(data) if hi is None else hi
     if hi <= lo:
         return data
     out = bytearray(data)
     i = rng.randrange(lo, hi)
-    out[i] = rng.choice([c for c in range(0x21, 0x7F) if c != out[i]])
+    out[i] = rng.choice([c for c in range(0x20, 0x7F) if c != out[i] and c not in avoid])
     return bytes(out)
 
 

@@ -16,70 +16,15 @@ from calsvc_protocols.adlp10 import Frame, Kind, encode_frame
 
 from calsvc.errors import DeviceFault, DeviceTimeout, LimitViolation, NotConnected, ProtocolError, Unreachable
 from calsvc.plugins import Pose, RobotDriver
+from calsvc.testing import ScriptedSerial
 
 Pairs = list[tuple[bytes | None, bytes | None]]
 
 
-class ScriptedPort:
-    """A fake serial port: each (written, answer) pair expects exactly ``written`` from the driver,
-    then makes ``answer`` readable. A pair with ``written`` None answers without waiting."""
-
-    def __init__(self, pairs: Pairs) -> None:
-        self.pairs = list(pairs)
-        self.timeout: float | None = 0.01
-        self.written = bytearray()
-        self._expect = bytearray()
-        self._readable = bytearray()
-        self.closed = False
-        self._pending = b""
-        self._next()
-
-    def _next(self) -> None:
-        while self.pairs and not self._expect:
-            written, answer = self.pairs.pop(0)
-            self._expect = bytearray(written or b"")
-            if not written:
-                self._readable += answer or b""
-            else:
-                self._pending = answer or b""
-
-    @property
-    def in_waiting(self) -> int:
-        return len(self._readable)
-
-    def read(self, size: int = 1) -> bytes:
-        if not self._readable:
-            time.sleep(self.timeout or 0)
-            return b""
-        out = bytes(self._readable[:size])
-        del self._readable[:size]
-        return out
-
-    def write(self, data: bytes) -> int:
-        self.written += data
-        for byte in data:
-            assert self._expect, f"unexpected byte 0x{byte:02x} written; wrote so far {bytes(self.written).hex()}"
-            assert byte == self._expect[0], (
-                f"wrote 0x{byte:02x}, script expected 0x{self._expect[0]:02x} (wrote {bytes(self.written).hex()})"
-            )
-            del self._expect[0]
-            if not self._expect:
-                self._readable += self._pending
-                self._pending = b""
-                self._next()
-        return len(data)
-
-    def flush(self) -> None:
-        pass
-
-    def reset_input_buffer(self) -> None:
-        self._readable.clear()
-
-    def close(self) -> None:
-        self.closed = True
-
-    def consumed(self) -> bool:
-        return not self.pairs and not self._expect and not self._readable
+def ScriptedPort(pairs: Pairs) -> ScriptedSerial:  # noqa: N802
+    """A fake serial port (calsvc.testing): each (written, answer) pair expects exactly ``written``
+    from the driver, then makes ``answer`` readable; ``written`` None answers without waiting."""
+    return ScriptedSerial(pairs)
 
 
 @contextmanager
@@ -92,7 +37,7 @@ def expected_protocol(pairs: Pairs, connect: bool = True, **config: Any) -> Iter
     if connect:
         robot.connect()
     yield robot
-    assert port.consumed(), f"script not consumed: {port.pairs!r} / expecting {bytes(port._expect).hex()}"
+    port.check_consumed()
 
 
 def data(seq: int, payload: bytes) -> bytes:
@@ -336,7 +281,7 @@ def test_stale_ack_in_the_line_does_not_settle_the_enq() -> None:
     # The first ENQ is lost; an ACK 0 left over from an earlier session must not be taken for its ACK
     # (the controller would then see READ_INFO 1 as a duplicate of its last frame and never answer).
     port = ScriptedPort([(CONNECT[0][0], None), *CONNECT])
-    port._readable += ack(0)
+    port.readable += ack(0)
     robot = S3Robot(S3Robot.Config(port="scripted", ack_timeout=0.05), transport=port)
     robot.connect()
     assert port.consumed() and robot.info.model == "IRB2000 / S3"
@@ -346,7 +291,7 @@ def test_port_failures_are_typed() -> None:
     with pytest.raises(NotConnected, match="cannot open"):
         S3Robot(S3Robot.Config(port="/dev/does-not-exist")).connect()
 
-    class Unplugged(ScriptedPort):
+    class Unplugged(ScriptedSerial):
         def read(self, size: int = 1) -> bytes:
             raise OSError(5, "Input/output error")
 

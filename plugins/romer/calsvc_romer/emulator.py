@@ -13,7 +13,6 @@ sent), ``delay`` (seconds before each reply).
 from __future__ import annotations
 
 import os
-import random
 import select
 import threading
 import time
@@ -44,12 +43,12 @@ from calsvc_protocols.romer import (
 )
 
 from calsvc.sim.world import World
+from calsvc.transport import FaultKnobs, flip_one_byte
 
-_PRINTABLE = [c for c in range(0x20, 0x7F) if c not in b"$*"]
 
-
-class RomerEmulator:
+class RomerEmulator(FaultKnobs):
     name: ClassVar[str] = "romer"
+    default_cell: ClassVar[str] = "motta"
 
     def __init__(
         self,
@@ -82,12 +81,7 @@ class RomerEmulator:
         self.probe = ProbeInfo(probe, probe_diameter_mm, accuracy_mm, probe_calibrated)
         for reply in (self.identity, self.probe):
             encode(reply)  # invalid texts fail here, not later in the server thread
-        self.corrupt_rate = corrupt_rate
-        self.drop_rate = drop_rate
-        self.silent = silent
-        self.delay = delay
-        self.rng = random.Random(seed)
-        self.stats = {"commands": 0, "bad_commands": 0, "replies": 0, "corrupted": 0, "dropped": 0}
+        self.init_faults(corrupt_rate=corrupt_rate, drop_rate=drop_rate, silent=silent, delay=delay, seed=seed)
         self.streaming = False
         self._rate = 0.0
         self._next_emit = 0.0
@@ -206,23 +200,15 @@ class RomerEmulator:
         self._point_id += 1
         return Point(self._point_id, mm[0], mm[1], mm[2], time.monotonic() - self._t0, 0, source)
 
+    def corrupt(self, data: bytes) -> bytes:
+        """One body byte changed (never to '$' or '*'): the checksum no longer matches."""
+        return flip_one_byte(data, self.rng, 1, len(data) - 5, avoid=b"$*")
+
     def _reply(self, reply: Reply) -> None:
-        if self.silent:
-            return
-        if self.drop_rate and self.rng.random() < self.drop_rate:
-            self.stats["dropped"] += 1
-            return
-        line = bytearray(encode(reply))
-        if self.corrupt_rate and self.rng.random() < self.corrupt_rate:
-            i = self.rng.randrange(1, len(line) - 5)  # a body byte: the checksum no longer matches
-            line[i] = self.rng.choice([c for c in _PRINTABLE if c != line[i]])
-            self.stats["corrupted"] += 1
-        if self.delay:
-            time.sleep(self.delay)
-        if self._fds is None:
+        line = self.faulted(encode(reply))
+        if line is None or self._fds is None:
             return
         try:
-            os.write(self._fds[0], bytes(line))
+            os.write(self._fds[0], line)
         except (BlockingIOError, OSError):
-            return
-        self.stats["replies"] += 1
+            self.stats["replies"] -= 1  # the line buffer was full: lost like a UART overrun

@@ -21,6 +21,7 @@ from pydantic import ValidationError
 
 from calsvc.errors import DeviceError, DeviceFault, DeviceTimeout, NotConnected, NotSupported, ProtocolError, Unreachable
 from calsvc.plugins import Instrument
+from calsvc.testing import ScriptedSerial, expected_serial
 
 IDN = b"$IDN*5E\r\n"
 PRB = b"$PRB*CB\r\n"
@@ -32,53 +33,20 @@ POINT2 = b"$PNT,2,905.4601,-285.6612,1187.1201,12.750,0,H*38\r\n"
 CONNECT = [(IDN, IDENTITY), (PRB, PROBE)]
 
 
-class ScriptedPort:
-    """A serial port that replays (expected write, reply) pairs, ``chunk`` bytes per read."""
-
-    def __init__(self, script: list[tuple[bytes, bytes]], chunk: int = 7) -> None:
-        self.script = list(script)
-        self.chunk = chunk
-        self.pending = bytearray()
-        self.timeout: float | None = None
-        self.closed = False
-
-    @property
-    def in_waiting(self) -> int:
-        return min(len(self.pending), self.chunk)
-
-    def write(self, data: bytes, /) -> int:
-        assert self.script, f"unexpected write {data!r}: the script is finished"
-        expected, reply = self.script.pop(0)
-        assert data == expected, f"wrote {data!r}, script expects {expected!r}"
-        self.pending += reply
-        return len(data)
-
-    def read(self, size: int = 1) -> bytes:
-        if not self.pending:
-            time.sleep(self.timeout or 0)  # what a real port does when nothing arrives
-            return b""
-        out = bytes(self.pending[: min(size, self.chunk)])
-        del self.pending[: len(out)]
-        return out
-
-    def reset_input_buffer(self) -> None:
-        self.pending.clear()
-
-    def close(self) -> None:
-        self.closed = True
+def ScriptedPort(script: list[tuple[bytes, bytes]]) -> ScriptedSerial:  # noqa: N802
+    """A serial port replaying (expected write, reply) pairs, 7 bytes per read (calsvc.testing)."""
+    return ScriptedSerial(script, chunk=7)
 
 
 @contextmanager
 def expected_protocol(script: list[tuple[bytes, bytes]], connect: bool = True,
                       **config: Any) -> Iterator[RomerArm]:
-    port = ScriptedPort((CONNECT if connect else []) + script)
     config.setdefault("timeout", 0.1)
-    arm = RomerArm(RomerConfig(port="scripted", **config), opener=lambda _cfg: port)
-    if connect:
-        arm.connect()
-    yield arm
-    assert not port.script, f"scripted exchanges left over: {port.script}"
-    assert not port.pending, f"reply bytes never read: {bytes(port.pending)!r}"
+    with expected_serial(lambda port: RomerArm(RomerConfig(port="scripted", **config), opener=lambda _cfg: port),
+                         (CONNECT if connect else []) + script, chunk=7) as arm:
+        if connect:
+            arm.connect()
+        yield arm
 
 
 def test_connect_reads_identity_and_probe() -> None:
@@ -228,7 +196,7 @@ def test_close_closes_the_port() -> None:
     with expected_protocol([]) as arm:
         port = arm._link.port if arm._link else None
         arm.close()
-        assert isinstance(port, ScriptedPort) and port.closed
+        assert isinstance(port, ScriptedSerial) and port.closed
         assert arm.status().state == "disconnected"
 
 
@@ -249,7 +217,7 @@ def test_nonexistent_port_is_reported_as_a_device_error() -> None:
         arm.connect()
 
 
-class FailingPort(ScriptedPort):
+class FailingPort(ScriptedSerial):
     def read(self, size: int = 1) -> bytes:
         raise OSError(5, "Input/output error")
 
