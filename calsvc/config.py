@@ -147,6 +147,16 @@ class SimConfig(_Model):
         "resumed campaign measures exactly what an uninterrupted one would")
 
 
+class VerifyConfig(_Model):
+    """The verification phase after identification (targets from the campaign's verification plans)."""
+
+    mode: Literal["joints", "cartesian"] = Field(
+        default="joints", description="joints: corrected joint targets (IK on the calibrated model); cartesian: "
+        "filtered Cartesian targets, solved by the controller's nominal model")
+    nominal: bool = Field(default=True, description="also move to every target with the nominal model (the "
+                          "measured 'before'); ISO 9283 plans always run both")
+
+
 class CellConfig(_Model):
     robot: dict[str, Any] = Field(description="robot driver table: driver = NAME plus the plugin's fields")
     instruments: list[dict[str, Any]] = Field(min_length=1, description="instrument driver tables")
@@ -156,6 +166,7 @@ class CellConfig(_Model):
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     measure: MeasureConfig = Field(default_factory=MeasureConfig)
     retries: RetryConfig = Field(default_factory=RetryConfig)
+    verify: VerifyConfig = Field(default_factory=VerifyConfig)
     sim: SimConfig | None = None
 
 

@@ -164,7 +164,7 @@ class Daemon:
             state, message = cell.state()
             runner = cell.runner
             text = f"{cell.name}: {state}"
-            if runner is not None and state in ("running", "paused", "identifying"):
+            if runner is not None and state in ("running", "paused", "identifying", "verifying"):
                 text += f" {runner.campaign}"
             if message:
                 text += f" ({message[:80]})"

@@ -50,6 +50,9 @@ class CampaignStart(_Msg):
     validation: list[PlanSpec] = Field(default_factory=_fresh_random)
     seed: int = Field(default=0, description="campaign seed (simulated cells: noise per pose and repeat)")
     identify: bool = Field(default=True, description="identify and validate once every pose is done")
+    verification: list[PlanSpec] = Field(
+        default_factory=list, description="targets never used in the fit, moved to with the identified model's "
+        "compensation after identification and measured (the measured 'after'); iso9283 plans give the standard's tables")
     name: str = Field(default="", max_length=200)
 
 
@@ -97,7 +100,7 @@ class CampaignInfo(_Msg):
     id: str
     cell: str
     name: str = ""
-    status: Literal["running", "paused", "identifying", "done", "aborted", "failed"]
+    status: Literal["running", "paused", "identifying", "verifying", "done", "aborted", "failed"]
     reason: str = ""
     created: float
     updated: float
@@ -172,7 +175,7 @@ class CellState(_Msg):
     """Published on calsvc/<cell>/state and the reply of calsvc/<cell>/status."""
 
     cell: str
-    state: Literal["idle", "running", "paused", "identifying", "fault", "stopping"]
+    state: Literal["idle", "running", "paused", "identifying", "verifying", "fault", "stopping"]
     message: str = ""
     campaign: str | None = None
     devices: list[DeviceState]

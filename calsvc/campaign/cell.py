@@ -7,7 +7,7 @@ import logging
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +16,8 @@ import numpy as np
 from calsvc.bus.messages import CampaignInfo, CampaignStart, DeviceState, ErrorCode, Stats
 from calsvc.campaign.engine import Devices, Emit, Runner
 from calsvc.campaign.journal import CampaignRow, Journal
-from calsvc.campaign.plans import FilePlan, PlanError, PlannedPose, PlanSpec, expand
+from calsvc.campaign import verify
+from calsvc.campaign.plans import CartesianPlan, FilePlan, Iso9283Plan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model
 from calsvc.core.chain import SerialChain
@@ -141,7 +142,7 @@ class CellRuntime:
         if self.devices is None:
             return "fault", self.error
         runner = self.runner
-        if runner is not None and runner.alive and runner.status in ("running", "paused", "identifying"):
+        if runner is not None and runner.alive and runner.status in ("running", "paused", "identifying", "verifying"):
             return runner.status, runner.reason
         return "idle", ""
 
@@ -187,10 +188,16 @@ class CellRuntime:
         poses: list[PlannedPose] = []
         specs: list[tuple[PlanSpec, str]] = [(s, "calibration") for s in request.calibration]
         specs += [(s, "validation") for s in request.validation]
+        specs += [(s, "verification") for s in request.verification]
         for spec, pose_set in specs:
-            if isinstance(spec, FilePlan):
+            if isinstance(spec, FilePlan | CartesianPlan) and spec.path is not None:
                 spec = spec.model_copy(update={"path": str(self.plan_file(spec.path))})
-            poses.extend(expand(spec, self.safety, pose_set))  # type: ignore[arg-type]
+            planned = list(expand(spec, self.safety, pose_set))  # type: ignore[arg-type]
+            if pose_set == "verification":
+                planned = verify.with_targets(planned, self.safety)
+                if self.config.verify.nominal or isinstance(spec, Iso9283Plan):
+                    poses.extend(replace(p, set=verify.NOMINAL) for p in planned)
+            poses.extend(planned)
         return poses
 
     def plan_file(self, name: str) -> Path:
@@ -217,7 +224,9 @@ class CellRuntime:
                      "robot": self.source.chain.name, "markers": list(self.config.markers),
                      "instruments": list(self.devices.instruments), "poses": len(poses),
                      "calibration": sum(p.set == "calibration" for p in poses),
-                     "validation": sum(p.set == "validation" for p in poses)}
+                     "validation": sum(p.set == "validation" for p in poses),
+                     "verification": sum(p.set in verify.SETS for p in poses),
+                     "targets": {str(i): list(p.target) for i, p in enumerate(poses) if p.target is not None}}
             self.journal.create(cid, self.name, request.seed, json.loads(request.model_dump_json()), poses, start)
             self.emit("documents", _doc(cid, "start", start))
             self._spawn(cid)
@@ -230,7 +239,7 @@ class CellRuntime:
                 return
             for row in self.journal.active(self.name):
                 log.info("cell %s: resuming campaign %s (%s)", self.name, row.id, row.status)
-                if row.status == "identifying":
+                if row.status in ("identifying", "verifying"):
                     self.journal.set_status(row.id, "running")
                 self._spawn(row.id)
                 return

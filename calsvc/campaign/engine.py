@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from calsvc.bus.messages import Document, JointsMsg, MeasurementMsg, Progress, Stats
+from calsvc.campaign import verify
 from calsvc.campaign.journal import Journal, ObservationRow, PoseRow
 from calsvc.campaign.safety import Safety
 from calsvc.config import CellConfig
@@ -181,7 +182,7 @@ class Runner:
     def _run(self) -> None:
         running = True
         while running and self._gate():
-            pending = self.journal.poses(self.campaign, "pending")
+            pending = [p for p in self.journal.poses(self.campaign, "pending") if p.set not in verify.SETS]
             if not pending:
                 break
             for pose in pending:
@@ -418,7 +419,12 @@ class Runner:
         except (InsufficientData, ValueError) as exc:
             self._finish("failed", f"identification: {exc}")
             return
-        self._finish("done", "", str(out), summary)
+        verified = verify.phase(self, out, summary)
+        if verified is None:  # aborted or shut down during verification
+            if self._abort is not None:
+                self._finish("aborted", self._abort, str(out), summary)
+            return
+        self._finish("done", "", str(out), verified)
 
 
 def _after(summary: dict[str, Any] | None) -> dict[str, Stats] | None:

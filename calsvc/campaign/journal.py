@@ -50,7 +50,7 @@ CREATE TABLE IF NOT EXISTS documents (
 );
 """
 
-ACTIVE = ("running", "paused", "identifying")
+ACTIVE = ("running", "paused", "identifying", "verifying")
 
 
 @dataclass(frozen=True)
@@ -186,6 +186,17 @@ class Journal:
                              "WHERE campaign=? AND idx=? AND status='pending'", (attempts, now, cid, idx))
             if cur.rowcount != 1:
                 raise RuntimeError(f"pose {idx} of campaign {cid} is not pending")
+            self._doc(db, cid, "event", event)
+
+    def update_targets(self, cid: str, targets: dict[int, tuple[float, ...]], event: dict[str, Any]) -> None:
+        """New joint targets for pending poses (compensated verification moves) and their document: one transaction."""
+        now = time.time()
+        with self._tx() as db:
+            for idx, q in targets.items():
+                cur = db.execute("UPDATE poses SET q=?, updated=? WHERE campaign=? AND idx=? AND status='pending'",
+                                 (json.dumps([float(v) for v in q]), now, cid, idx))
+                if cur.rowcount != 1:
+                    raise RuntimeError(f"pose {idx} of campaign {cid} is not pending")
             self._doc(db, cid, "event", event)
 
     def skip_pose(self, cid: str, idx: int, reason: str, event: dict[str, Any], attempts: int) -> None:

@@ -19,10 +19,12 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from calsvc.campaign.safety import Safety
-from calsvc.core.ik import solve_many
+from calsvc.core import se3
+from calsvc.core.ik import solve_many, solve_pose
+from calsvc.core.iso9283 import cube_corners, standard_poses
 from calsvc.errors import LimitViolation
 
-PoseSet = Literal["calibration", "validation"]
+PoseSet = Literal["calibration", "validation", "verification", "verification-nominal"]
 
 
 class _Spec(BaseModel):
@@ -41,18 +43,82 @@ class MottaPlan(_Spec):
     seed: int = Field(default=0, description="seeds the IK start configurations (wrist attitudes)")
 
 
+Vec3 = tuple[float, float, float]
+
+
 class GridPlan(_Spec):
+    """An n x m x k box of points (robot base frame, first marker): from ``min`` to ``max``, or
+    ``counts`` points at ``spacing`` around ``centre`` (Scraggs: 5 x 5 x 3 at 20 mm per region).
+    ``rpy`` fixes the tool orientation (roll, pitch, yaw of the tip frame, rad); without it the IK
+    keeps the orientation free."""
+
     kind: Literal["grid"] = "grid"
-    min: tuple[float, float, float]
-    max: tuple[float, float, float]
+    min: Vec3 | None = None
+    max: Vec3 | None = None
+    centre: Vec3 | None = None
+    spacing: float | None = Field(default=None, gt=0, description="m between neighbouring points (with centre)")
     counts: tuple[int, int, int] = (3, 3, 3)
+    rpy: Vec3 | None = Field(default=None, description="tool orientation of every point (rad)")
+    region: str = Field(default="grid", max_length=100)
     seed: int = 0
 
     @model_validator(mode="after")
     def _bounded(self) -> GridPlan:
         if min(self.counts) < 1 or max(self.counts) > 100 or int(np.prod(self.counts)) > 100000:
             raise ValueError("counts: each 1..100 and at most 100000 poses in all")
+        box = self.min is not None and self.max is not None
+        around = self.centre is not None and self.spacing is not None
+        if box == around or (box and (self.centre is not None or self.spacing is not None)) \
+                or (around and (self.min is not None or self.max is not None)):
+            raise ValueError("give min and max, or centre and spacing")
         return self
+
+    def points(self) -> np.ndarray:
+        if self.centre is not None and self.spacing is not None:
+            half = (np.array(self.counts) - 1) * self.spacing / 2
+            lo, hi = np.array(self.centre) - half, np.array(self.centre) + half
+        else:
+            lo, hi = np.array(self.min), np.array(self.max)
+        axes = [np.linspace(a, b, n) for a, b, n in zip(lo, hi, self.counts, strict=True)]
+        return np.array([[x, y, z] for x in axes[0] for y in axes[1] for z in axes[2]])
+
+
+class CartesianPlan(_Spec):
+    """Cartesian targets of the first marker (robot base frame): inline, or a CSV file with header
+    x,y,z[,qx,qy,qz,qw] (m; the quaternion is the tip frame's orientation) and optional 'region'."""
+
+    kind: Literal["cartesian"] = "cartesian"
+    targets: list[list[float]] | None = Field(default=None, max_length=100000,
+                                              description="rows x,y,z or x,y,z,qx,qy,qz,qw")
+    path: str | None = None
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _one_source(self) -> CartesianPlan:
+        if (self.targets is None) == (self.path is None):
+            raise ValueError("give targets or path")
+        for i, row in enumerate(self.targets or []):
+            if len(row) not in (3, 7) or not all(np.isfinite(row)):
+                raise ValueError(f"targets[{i}]: need 3 (x,y,z) or 7 (x,y,z,qx,qy,qz,qw) finite numbers")
+            if len(row) == 7 and abs(float(np.linalg.norm(row[3:])) - 1.0) > 1e-3:
+                raise ValueError(f"targets[{i}]: the quaternion must have unit length")
+        return self
+
+
+class Iso9283Plan(_Spec):
+    """ISO 9283 pose test: P1..P5 on the diagonal plane of a cube (the largest one reachable with
+    the tool orientation, or the one given), visited P1, P5, P4, P3, P2 for ``cycles`` cycles.
+    ``multidirectional``: each pose is also approached along -x, -y, -z of the base frame from
+    ``approach`` metres away (the approach poses are measured too, and left out of the tables)."""
+
+    kind: Literal["iso9283"] = "iso9283"
+    centre: Vec3 | None = Field(default=None, description="cube centre, base frame (default: in front of the robot)")
+    edge: float | None = Field(default=None, gt=0, description="cube edge (default: the largest reachable)")
+    rpy: Vec3 | None = Field(default=None, description="tool orientation at every test pose (rad)")
+    cycles: int = Field(default=30, ge=1, le=1000)
+    multidirectional: bool = False
+    approach: float = Field(default=0.05, gt=0, le=0.5)
+    seed: int = 0
 
 
 class RandomPlan(_Spec):
@@ -87,7 +153,8 @@ class FilePlan(_Spec):
     path: str
 
 
-PlanSpec = Annotated[MottaPlan | GridPlan | RandomPlan | JointsPlan | FilePlan, Field(discriminator="kind")]
+AnyPlan = MottaPlan | GridPlan | RandomPlan | JointsPlan | FilePlan | CartesianPlan | Iso9283Plan
+PlanSpec = Annotated[AnyPlan, Field(discriminator="kind")]
 
 
 @dataclass(frozen=True)
@@ -97,6 +164,8 @@ class PlannedPose:
     q: tuple[float, ...]
     reason: str | None = None
     """Why the pose will be skipped (unreachable, outside limits); None when it can be run."""
+    target: tuple[float, ...] | None = None
+    """Cartesian plans: the first marker's target x, y, z (m, base frame) [+ tip quaternion x, y, z, w]."""
 
 
 class PlanError(ValueError):
@@ -151,22 +220,42 @@ def _cube_points(centre: np.ndarray, edge: float, full: bool) -> np.ndarray:
     return points
 
 
-def _solve(safety: Safety, targets: np.ndarray, seed: int, region: str, pose_set: PoseSet,
-           tol: float = 1e-6) -> list[PlannedPose]:
+def _solve(safety: Safety, targets: np.ndarray, seed: int, region: str | list[str], pose_set: PoseSet,
+           tol: float = 1e-6, rotations: np.ndarray | None = None) -> list[PlannedPose]:
+    """Nominal IK for each target point (and tip rotation, when given), nearest samples as seeds."""
     rng = np.random.default_rng(seed)
     qs, pts = _samples(safety, 3000, rng)
     off = _marker_offset(safety)
+    tool = se3.transform(translation=off)
     out = []
-    for target in targets:
+    for i, target in enumerate(np.atleast_2d(targets)):
+        label = region if isinstance(region, str) else region[i]
         near = np.argsort(np.linalg.norm(pts - target, axis=1))[:6]
-        (res,) = solve_many(safety.chain, target[None, :], qs[near], off, safety.lower, safety.upper, tol)
-        q = tuple(float(v) for v in res.q)
-        if not res.converged:
-            reason = (f"unreachable: no IK solution within limits for ({target[0]:.3f}, {target[1]:.3f}, "
-                      f"{target[2]:.3f}) m (closest {res.error * 1e3:.1f} mm)")
-            out.append(PlannedPose(pose_set, region, q, reason))
+        where = f"({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}) m"
+        if rotations is None:
+            (res,) = solve_many(safety.chain, target[None, :], qs[near], off, safety.lower, safety.upper, tol)
+            q_arr, converged, miss = res.q, res.converged, f"closest {res.error * 1e3:.1f} mm"
+            stored: tuple[float, ...] = tuple(float(v) for v in target)
+        else:
+            rot = rotations[i]
+            goal = se3.transform(rot, target)  # the tool frame: tip orientation, at the marker
+            best = None
+            for k in near:
+                r = solve_pose(safety.chain, goal, qs[k], tool, safety.lower, safety.upper, tol=tol, rot_tol=1e-6)
+                if best is None or r.position_error + 0.5 * r.rotation_error < best.position_error + 0.5 * best.rotation_error:
+                    best = r
+                if r.converged:
+                    break
+            assert best is not None
+            q_arr, converged = best.q, best.converged
+            miss = f"closest {best.position_error * 1e3:.1f} mm, {np.degrees(best.rotation_error):.2f} deg"
+            stored = tuple(float(v) for v in target) + tuple(float(v) for v in se3.matrix_to_quat(rot))
+        q = tuple(float(v) for v in q_arr)
+        if not converged:
+            out.append(PlannedPose(pose_set, label, q, f"unreachable: no IK solution within limits for {where} "
+                                   f"({miss})", stored))
             continue
-        out.append(PlannedPose(pose_set, region, q, _violation(safety, res.q)))
+        out.append(PlannedPose(pose_set, label, q, _violation(safety, q_arr), stored))
     return out
 
 
@@ -178,8 +267,7 @@ def _violation(safety: Safety, q: np.ndarray) -> str | None:
     return None
 
 
-def expand(spec: MottaPlan | GridPlan | RandomPlan | JointsPlan | FilePlan, safety: Safety,
-           pose_set: PoseSet) -> Iterator[PlannedPose]:
+def expand(spec: AnyPlan, safety: Safety, pose_set: PoseSet) -> Iterator[PlannedPose]:
     """The poses of one plan spec, in order."""
     if isinstance(spec, MottaPlan):
         centres, edge = motta_regions(safety, spec.edge, spec.centres)
@@ -188,9 +276,13 @@ def expand(spec: MottaPlan | GridPlan | RandomPlan | JointsPlan | FilePlan, safe
             name = f"central-{i + 1}" if central else f"external-{i - 2}"
             yield from _solve(safety, _cube_points(c, edge, central), spec.seed + 101 * i, name, pose_set)
     elif isinstance(spec, GridPlan):
-        axes = [np.linspace(lo, hi, n) for lo, hi, n in zip(spec.min, spec.max, spec.counts, strict=True)]
-        pts = np.array([[x, y, z] for x in axes[0] for y in axes[1] for z in axes[2]])
-        yield from _solve(safety, pts, spec.seed, "grid", pose_set)
+        pts = spec.points()
+        rots = None if spec.rpy is None else np.repeat(se3.rpy_matrix(*spec.rpy)[None], len(pts), axis=0)
+        yield from _solve(safety, pts, spec.seed, spec.region, pose_set, rotations=rots)
+    elif isinstance(spec, CartesianPlan):
+        yield from _cartesian(spec, safety, pose_set)
+    elif isinstance(spec, Iso9283Plan):
+        yield from _iso9283(spec, safety, pose_set)
     elif isinstance(spec, RandomPlan):
         yield from _random(spec, safety, pose_set)
     elif isinstance(spec, JointsPlan):
@@ -247,3 +339,124 @@ def _from_file(path: Path, safety: Safety, default_set: PoseSet) -> Iterator[Pla
             raise PlanError(f"{path}:{lineno}: set must be calibration or validation, not {pose_set!r}")
         yield PlannedPose(pose_set, (row.get("region") or "file").strip(), tuple(float(v) for v in q),  # type: ignore[arg-type]
                           _violation(safety, q))
+
+
+def _cartesian(spec: CartesianPlan, safety: Safety, pose_set: PoseSet) -> Iterator[PlannedPose]:
+    if spec.targets is not None:
+        rows, regions = [list(map(float, r)) for r in spec.targets], ["cartesian"] * len(spec.targets)
+    else:
+        rows, regions = _read_targets(Path(str(spec.path)))
+    if not rows:
+        raise PlanError("cartesian plan: no targets")
+    full = [len(r) == 7 for r in rows]
+    if any(full) and not all(full):
+        raise PlanError("cartesian plan: give a quaternion on every target or on none")
+    pts = np.array([r[:3] for r in rows])
+    rots = np.array([se3.quat_to_matrix(np.array(r[3:])) for r in rows]) if all(full) else None
+    yield from _solve(safety, pts, spec.seed, regions, pose_set, rotations=rots)
+
+
+def _read_targets(path: Path) -> tuple[list[list[float]], list[str]]:
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise PlanError(f"{path}: cannot read the target file: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise PlanError(f"{path}: not a text (UTF-8) CSV of Cartesian targets") from None
+    reader = csv.DictReader(text.splitlines())
+    fields = set(reader.fieldnames or [])
+    if not {"x", "y", "z"} <= fields:
+        raise PlanError(f"{path}:1: need a header with x,y,z (m) and optionally qx,qy,qz,qw")
+    quat = {"qx", "qy", "qz", "qw"} <= fields
+    rows, regions = [], []
+    for lineno, row in enumerate(reader, start=2):
+        cols = ["x", "y", "z"] + (["qx", "qy", "qz", "qw"] if quat else [])
+        try:
+            values = [float(row[c]) for c in cols]
+        except (KeyError, TypeError, ValueError):
+            raise PlanError(f"{path}:{lineno}: need numeric {','.join(cols)}") from None
+        if not all(np.isfinite(values)):
+            raise PlanError(f"{path}:{lineno}: every value must be finite")
+        if quat and abs(float(np.linalg.norm(values[3:]))) < 1e-9:
+            raise PlanError(f"{path}:{lineno}: the quaternion qx,qy,qz,qw is zero")
+        if quat:
+            values[3:] = list(np.array(values[3:]) / np.linalg.norm(values[3:]))
+        rows.append(values)
+        regions.append((row.get("region") or "cartesian").strip())
+    return rows, regions
+
+
+ISO_ORDER = (0, 4, 3, 2, 1)
+"""The standard's cycle: P1, P5, P4, P3, P2."""
+ISO_DIRECTIONS = {"-x": (-1.0, 0.0, 0.0), "-y": (0.0, -1.0, 0.0), "-z": (0.0, 0.0, -1.0)}
+"""Multi-directional approaches: the robot arrives moving along +x, +y, +z (from the minus side)."""
+
+
+def iso_label(pose: int, cycle: int, direction: str | None = None) -> str:
+    """The region label of an ISO 9283 test pose: ``iso9283/P3/7`` (cycle 7) or ``iso9283/P3/7/-x``."""
+    return f"iso9283/P{pose}/{cycle}" + (f"/{direction}" if direction else "")
+
+
+def parse_iso_label(region: str) -> tuple[int, int, str | None] | None:
+    """(pose 1..5, cycle, approach direction or None) of an ISO test pose label; None otherwise."""
+    parts = region.split("/")
+    if len(parts) not in (3, 4) or parts[0] != "iso9283" or not parts[1].startswith("P"):
+        return None
+    try:
+        return int(parts[1][1:]), int(parts[2]), parts[3] if len(parts) == 4 else None
+    except ValueError:
+        return None
+
+
+def iso_cube(spec: Iso9283Plan, safety: Safety) -> tuple[np.ndarray, float]:
+    """The test cube: the one given, or the largest whose corners and P1..P5 the nominal IK reaches."""
+    if spec.centre is not None:
+        centre = np.array(spec.centre, dtype=float)
+    else:
+        centres, _ = motta_regions(safety)
+        centre = centres[1]
+    if spec.edge is not None:
+        return centre, spec.edge
+    rots = None if spec.rpy is None else np.repeat(se3.rpy_matrix(*spec.rpy)[None], 13, axis=0)
+
+    def fits(edge: float) -> bool:
+        pts = np.vstack([cube_corners(centre, edge), standard_poses(centre, edge)])
+        return all(p.reason is None for p in _solve(safety, pts, spec.seed, "iso9283", "validation",
+                                                    rotations=rots))
+
+    lo, hi = 0.0, 1.5 * float(np.max(np.linalg.norm(_samples(safety, 500, np.random.default_rng(1))[1], axis=1)))
+    for _ in range(7):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    if lo < 0.02:
+        raise PlanError(f"iso9283: no cube of 20 mm or more around ({centre[0]:.3f}, {centre[1]:.3f}, "
+                        f"{centre[2]:.3f}) m is reachable with this tool orientation; give centre/edge")
+    return centre, lo
+
+
+def _iso9283(spec: Iso9283Plan, safety: Safety, pose_set: PoseSet) -> Iterator[PlannedPose]:
+    centre, edge = iso_cube(spec, safety)
+    pts = standard_poses(centre, edge)
+    rot = None if spec.rpy is None else se3.rpy_matrix(*spec.rpy)
+    directions: list[str | None] = list(ISO_DIRECTIONS) if spec.multidirectional else [None]
+    # Each test pose (and approach pose) is solved once: every cycle commands the very same joints.
+    targets, labels = [], []
+    for d in directions:
+        for k in range(5):
+            if d is not None:
+                targets.append(pts[k] + spec.approach * np.array(ISO_DIRECTIONS[d]))
+                labels.append(f"iso9283/approach/P{k + 1}/{d}")
+            targets.append(pts[k])
+            labels.append(f"iso9283/P{k + 1}")
+    rots = None if rot is None else np.repeat(rot[None], len(targets), axis=0)
+    solved = _solve(safety, np.array(targets), spec.seed, labels, pose_set, rotations=rots)
+    per_dir = len(solved) // len(directions)
+    for cycle in range(1, spec.cycles + 1):
+        for di, d in enumerate(directions):
+            block = solved[di * per_dir:(di + 1) * per_dir]
+            step = 2 if d is not None else 1
+            for k in ISO_ORDER:
+                if d is not None:
+                    yield block[step * k]
+                pose = block[step * k + step - 1]
+                yield PlannedPose(pose.set, iso_label(k + 1, cycle, d), pose.q, pose.reason, pose.target)

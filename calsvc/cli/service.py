@@ -454,7 +454,7 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
                         print(msg.model_dump_json(), flush=True)
                     bar.update(task, completed=msg.done, description=f"{campaign} {msg.status}",
                                figures=_figures(msg))
-                if not msgs or msgs[-1].status in FINAL or msgs[-1].status in ("paused", "identifying"):
+                if not msgs or msgs[-1].status in FINAL or msgs[-1].status in ("paused", "identifying", "verifying"):
                     info = status()
                     if info.status == "paused" and not as_json:
                         bar.update(task, description=f"{campaign} paused: {info.reason}")
@@ -487,11 +487,16 @@ def print_summary(info: Any, console: Any) -> None:
         table = Table(title="position error (mm)")
         for col in ("set", "", "mean", "RMS", "max", "std", "n"):
             table.add_column(col, justify="left" if col in ("set", "") else "right")
+        labels = {"verification": {"before": "before (nominal moves, measured)",
+                                   "after": "verified (compensated moves, measured)",
+                                   "residual": "model residual at those moves"}}
         for s, phases in info.statistics.items():
-            for phase in ("before", "after"):
+            for phase in ("before", "after", "residual"):
+                if phase not in phases:
+                    continue
                 st = phases[phase]
-                table.add_row(s, phase, *(f"{v * 1e3:.4f}" for v in (st.mean, st.rms, st.max, st.std)),
-                              str(st.count))
+                table.add_row(s, labels.get(s, {}).get(phase, phase),
+                              *(f"{v * 1e3:.4f}" for v in (st.mean, st.rms, st.max, st.std)), str(st.count))
         console.print(table)
     if info.result_dir:
         console.print(f"results: {info.result_dir}")

@@ -1,0 +1,143 @@
+"""The verification phase: compensated moves to fresh targets measured through the cell's devices;
+grid, cartesian and ISO 9283 plans."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from calsvc import robots
+from calsvc.bus.messages import CampaignStart
+from calsvc.campaign.cell import CellRuntime
+from calsvc.campaign.journal import Journal
+from calsvc.campaign.plans import CartesianPlan, GridPlan, Iso9283Plan, MottaPlan, PlanError, RandomPlan, expand
+from calsvc.campaign.safety import Safety
+from calsvc.config import CellConfig
+from calsvc.core import se3
+from calsvc.plugins import registry
+
+CHAIN = robots.load("irb2000")
+MARKER = [0.0, 0.0, 0.05]
+
+
+def cell_config(**extra: Any) -> CellConfig:
+    data: dict[str, Any] = {"robot": {"driver": "sim", "world": "vcell"},
+                            "instruments": [{"driver": "sim", "world": "vcell", "instrument": "romer"}],
+                            "model": {"robot": "irb2000"}, "markers": {"tcp": MARKER}, "measure": {"repeats": 1},
+                            "retries": {"device": 2, "delay": 0.0},
+                            "sim": {"preset": "motta", "seed": 3, "world": "vcell"}}
+    data.update(extra)
+    return CellConfig.model_validate(data)
+
+
+SAFETY = Safety.for_cell(CHAIN, cell_config())
+
+
+def run_cell(tmp_path: Path, request: CampaignStart, **extra: Any) -> tuple[CellRuntime, Any]:
+    journal = Journal(tmp_path / "journal.sqlite")
+    cell = CellRuntime("vcell", cell_config(**extra), journal, tmp_path, lambda *_: None, registry())
+    cell.open()
+    assert cell.devices is not None, cell.error
+    cid = cell.start_campaign(request)
+    assert cell.runner is not None
+    cell.runner.join(120)
+    row = journal.campaign(cid)
+    assert row is not None and row.status == "done", row.reason if row else None
+    return cell, row
+
+
+# --- plans ------------------------------------------------------------------------------------------
+def test_grid_around_a_point_at_a_spacing_with_a_tool_orientation() -> None:
+    spec = GridPlan(centre=(1.0, 0.0, 1.0), spacing=0.02, counts=(5, 5, 3), rpy=(np.pi, 0.0, 0.0))
+    poses = list(expand(spec, SAFETY, "calibration"))
+    assert len(poses) == 75 and all(p.reason is None for p in poses)
+    pts = np.array([SAFETY.points(np.array(p.q))[1] for p in poses])
+    assert pts.min(axis=0) == pytest.approx([0.96, -0.04, 0.98], abs=1e-5)
+    assert pts.max(axis=0) == pytest.approx([1.04, 0.04, 1.02], abs=1e-5)
+    for p in poses[:5]:
+        r = CHAIN.fk(np.array(p.q))[:3, :3]
+        assert np.linalg.norm(se3.log3(r.T @ se3.rpy_matrix(np.pi, 0, 0))) < 1e-5
+        assert len(p.target) == 7  # position + the tip quaternion
+    with pytest.raises(ValueError, match="min and max, or centre and spacing"):
+        GridPlan(centre=(1.0, 0, 1.0), min=(0, 0, 0), max=(1, 1, 1))
+
+
+def test_cartesian_plan_file_and_its_errors(tmp_path: Path) -> None:
+    path = tmp_path / "targets.csv"
+    path.write_text("x,y,z,region\n1.0,0.1,1.0,a\n1.1,-0.1,0.9,b\n5.0,0,1.0,far\n")
+    poses = list(expand(CartesianPlan(path=str(path)), SAFETY, "validation"))
+    assert [p.region for p in poses] == ["a", "b", "far"]
+    assert poses[0].reason is None and poses[2].reason is not None and poses[2].reason.startswith("unreachable")
+    reached = SAFETY.points(np.array(poses[1].q))[1]
+    assert reached == pytest.approx([1.1, -0.1, 0.9], abs=1e-5)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y,z\n1.0,0.1,1.0\n1.0,nope,1.0\n")
+    with pytest.raises(PlanError, match=r"bad.csv:3: need numeric x,y,z"):
+        list(expand(CartesianPlan(path=str(bad)), SAFETY, "validation"))
+    with pytest.raises(ValueError, match="targets\\[0\\]"):
+        CartesianPlan(targets=[[1.0, 2.0]])
+
+
+def test_iso9283_plan_cycles_the_five_poses_in_the_standard_order() -> None:
+    spec = Iso9283Plan(centre=(1.0, 0.0, 1.0), edge=0.3, cycles=3)
+    poses = list(expand(spec, SAFETY, "verification"))
+    assert [p.region for p in poses[:5]] == [f"iso9283/P{k}/1" for k in (1, 5, 4, 3, 2)]
+    assert len(poses) == 15 and all(p.reason is None for p in poses)
+    assert poses[0].q == poses[5].q  # every cycle commands the same joints
+    assert poses[0].target == pytest.approx((1.0, 0.0, 1.0))
+    multi = list(expand(spec.model_copy(update={"multidirectional": True, "cycles": 1}), SAFETY, "verification"))
+    assert len(multi) == 30 and sum(p.region.startswith("iso9283/approach") for p in multi) == 15
+
+
+def test_iso9283_largest_cube_is_reachable_and_bounded() -> None:
+    from calsvc.campaign.plans import _solve, iso_cube
+    from calsvc.core.iso9283 import cube_corners, standard_poses
+
+    centre, edge = iso_cube(Iso9283Plan(cycles=1), SAFETY)
+
+    def reachable(e: float) -> bool:
+        pts = np.vstack([cube_corners(centre, e), standard_poses(centre, e)])
+        return all(p.reason is None for p in _solve(SAFETY, pts, 0, "t", "validation"))
+
+    assert 0.1 < edge < 2.5
+    assert reachable(edge) and not reachable(1.3 * edge)
+
+
+# --- the phase --------------------------------------------------------------------------------------
+def test_compensated_moves_are_measured_below_the_nominal_ones(tmp_path: Path) -> None:
+    verification = [RandomPlan(count=15, seed=77, space="cartesian", regions="motta"),
+                    Iso9283Plan(centre=(1.0, 0.0, 1.0), edge=0.3, cycles=4)]
+    request = CampaignStart(calibration=[MottaPlan()], validation=[RandomPlan(count=10, seed=5)],
+                            verification=verification, seed=2)
+    cell, row = run_cell(tmp_path, request)
+    stats = row.summary["statistics"]["verification"]
+    world = cell.world
+    assert stats["after"]["count"] == 15 + 20 and stats["before"]["count"] == 35
+    # Measured: the compensated moves are far better than the nominal ones ...
+    assert stats["after"]["mean"] < 0.35 * stats["before"]["mean"]
+    # ... and within a stated factor of the floor the cell's repeatability and instrument allow
+    # (the sigma x sqrt(8/pi) mean length of a 3-D Gaussian error, with the world's joint jitter).
+    sigma = world.instruments["romer"].noise.sigma
+    assert stats["after"]["mean"] < 8 * sigma * np.sqrt(8 / np.pi) + 0.2e-3
+    # The model's residual at those moves is its prediction; the measured error is not smaller than noise.
+    assert stats["residual"]["count"] == stats["after"]["count"]
+    result = json.loads((Path(row.result_dir) / "verification.json").read_text())
+    iso = row.summary["iso9283"]
+    assert set(iso) == {"before", "after"}
+    ap_before = max(p["ap"] for p in iso["before"]["poses"])
+    ap_after = max(p["ap"] for p in iso["after"]["poses"])
+    assert ap_after < 0.5 * ap_before
+    assert [p["pose"] for p in iso["after"]["poses"]] == ["P1", "P2", "P3", "P4", "P5"]
+    assert all(p["n"] == 4 for p in iso["after"]["poses"]) and iso["after"]["distance"][0]["n"] == 4
+    assert result["mode"] == "joints" and len(result["poses"]) == 70
+    # The compensated joints went to the journal, differing from the nominal plan by the correction.
+    poses = cell.journal.poses(row.id)
+    nominal = [p for p in poses if p.set == "verification-nominal"]
+    compensated = [p for p in poses if p.set == "verification"]
+    assert len(nominal) == len(compensated) == 35
+    delta = np.abs(np.array(nominal[0].q) - np.array(compensated[0].q)).max()
+    assert 1e-6 < delta < 0.05
