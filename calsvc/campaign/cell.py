@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 
 from calsvc.bus.messages import CampaignInfo, CampaignStart, DeviceState, ErrorCode, Stats
+from calsvc.campaign import verify
 from calsvc.campaign.engine import Devices, Emit, Runner
 from calsvc.campaign.journal import CampaignRow, Journal
-from calsvc.campaign import verify
 from calsvc.campaign.plans import CartesianPlan, FilePlan, Iso9283Plan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model

@@ -242,7 +242,8 @@ def _solve(safety: Safety, targets: np.ndarray, seed: int, region: str | list[st
             best = None
             for k in near:
                 r = solve_pose(safety.chain, goal, qs[k], tool, safety.lower, safety.upper, tol=tol, rot_tol=1e-6)
-                if best is None or r.position_error + 0.5 * r.rotation_error < best.position_error + 0.5 * best.rotation_error:
+                score = r.position_error + 0.5 * r.rotation_error
+                if best is None or score < best.position_error + 0.5 * best.rotation_error:
                     best = r
                 if r.converged:
                     break

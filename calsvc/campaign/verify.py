@@ -29,7 +29,7 @@ import json
 import logging
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
@@ -48,8 +48,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("calsvc.campaign")
 
-NOMINAL = "verification-nominal"
-COMPENSATED = "verification"
+NOMINAL: Final = "verification-nominal"
+COMPENSATED: Final = "verification"
 SETS = (NOMINAL, COMPENSATED)
 PLAN_DOC = "verification-plan"
 
@@ -213,10 +213,8 @@ def evaluate(journal: Any, campaign: str, cal: Calibrated, marker: str, instrume
         ids, q, measured, tgt, quat = _rows(journal.observations(campaign, pose_set, instrument), marker, targets)
         if len(ids) == 0:
             continue
-        if phase_name == "before":
-            frame = register(tgt, measured) if len(ids) >= 3 else cal.base
-        else:
-            frame = cal.base
+        # before: the nominal cell at its best-fit frame; after: the identified frame, no refit.
+        frame = register(tgt, measured) if phase_name == "before" and len(ids) >= 3 else cal.base
         expected = tgt @ frame[:3, :3].T + frame[:3, 3]
         err = position_errors(expected, measured)
         stats[phase_name] = _stats(err)
