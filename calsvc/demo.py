@@ -4,7 +4,15 @@ An ABB IRB2000 on an S3 controller (``abb-s3`` emulator, ADLP-10/ARAP on a pty) 
 (``romer`` emulator, ROMER-line on a pty) stand in one simulated Motta cell; an in-process daemon
 drives them; a client talks to it over zenoh on loopback: it starts the Motta campaign (three
 central cubes of 27 poses and two external cubes of 9 = 99 calibration poses) plus fresh random
-validation poses, watches it, and prints the before/after table on the held-out poses.
+validation poses, then -- the verification phase -- moves the robot to 30 fresh Cartesian targets
+in the cubes with the nominal model and again with the identified model's compensation, measures
+where it really went, and prints the paper's figures beside calsvc's.
+
+Every demo cell prints the same ``--json`` shape (:func:`uniform`): ``before`` (nominal model on
+the held-out poses), ``after`` (the identified model's residual there), ``verified`` (the measured
+error of the compensated moves) -- each ``{mean, rms, max, std, n}`` in metres -- plus ``paper``
+(the seed's published before/after, mm), ``floor`` (the data-sheet repeatability and instrument
+accuracy that no calibration can beat) and ``results``.
 """
 
 from __future__ import annotations
@@ -17,10 +25,80 @@ from pathlib import Path
 from typing import Any
 
 MARKER = (0.0, 0.0, 0.05)
+VERIFY_TARGETS = 30
+"""Fresh Cartesian verification targets (each moved to twice: nominal, then compensated)."""
 
 
 class DemoError(RuntimeError):
     pass
+
+
+PAPERS: dict[str, dict[str, Any]] = {
+    "motta": {"source": "Motta, de Carvalho, McMaster 2001 (IRB2000 + ROMER arm)", "statistic": "mean",
+              "before_mm": 1.5, "after_mm": 0.3},
+    "ensta-ur10e": {"source": "ENSTA robot_arm_calibration slides 2023 (UR10e + OptiTrack)", "statistic": "mean",
+                    "before_mm": 77.7, "after_mm": 2.0},
+    "ensta-panda": {"source": "ENSTA robot_arm_calibration slides 2023 (Panda + OptiTrack)", "statistic": "mean",
+                    "before_mm": 12.3, "after_mm": 1.7},
+}
+for _paper in PAPERS.values():
+    _paper["improvement"] = 100.0 * (1 - _paper["after_mm"] / _paper["before_mm"])
+
+
+def stats_dict(st: Any) -> dict[str, float] | None:
+    """{mean, rms, max, std, n} (m) of a Stats message, or None."""
+    if st is None:
+        return None
+    return {"mean": st.mean, "rms": st.rms, "max": st.max, "std": st.std, "n": st.count}
+
+
+def floor(cell: str) -> dict[str, float]:
+    """What no calibration can beat: the robot's data-sheet repeatability and the instrument's accuracy."""
+    from calsvc.sim.cells import datasheet
+
+    sheet = datasheet(cell)
+    return {"repeatability": sheet["repeatability"], "instrument": sheet["instrument"],
+            "value": float((sheet["repeatability"] ** 2 + sheet["instrument"] ** 2) ** 0.5)}
+
+
+def uniform(cell: str, final: Any, devices: str, seconds: float, details: dict[str, Any] | None = None,
+            iso9283: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The demo's JSON, the same keys for every cell."""
+    stats = final.statistics or {}
+    held = stats.get("validation") or stats.get("calibration") or {}
+    ver = stats.get("verification") or {}
+    return {
+        "cell": cell,
+        "before": stats_dict(held.get("before")),
+        "after": stats_dict(held.get("after")),
+        "verified": stats_dict(ver.get("after")),
+        "verification": {"nominal_moves": stats_dict(ver.get("before")), "model_residual": stats_dict(ver.get("residual"))},
+        "paper": PAPERS[cell],
+        "floor": floor(cell),
+        "results": final.result_dir,
+        "campaign": final.id,
+        "devices": devices,
+        "poses": {"measured": final.measured, "skipped": final.skipped, "total": final.total},
+        "iso9283": iso9283,
+        "seconds": seconds,
+        "details": details or {},
+    }
+
+
+def comparison(out: dict[str, Any]) -> str:
+    """Paper vs calsvc: before, after (measured, compensated moves) and improvement."""
+    p = out["paper"]
+    before = out["before"]["mean"] * 1e3
+    verified = out["verified"]["mean"] * 1e3 if out["verified"] else float("nan")
+    lines = [f"{out['cell']}: paper vs calsvc ({p['statistic']} position error, mm)",
+             f"{'':44s} {'paper':>8s} {'calsvc':>9s}",
+             f"{'before (nominal model, held-out poses)':44s} {p['before_mm']:>8.2f} {before:>9.3f}",
+             f"{'after, measured (compensated moves, n=' + str(out['verified']['n'] if out['verified'] else 0) + ')':44s} "
+             f"{p['after_mm']:>8.2f} {verified:>9.3f}",
+             f"{'improvement':44s} {p['improvement']:>7.1f}% {100 * (1 - verified / before):>8.1f}%",
+             f"{'model residual on the held-out poses':44s} {'':>8s} {out['after']['mean'] * 1e3:>9.3f}",
+             f"{'floor (repeatability (+) instrument)':44s} {'':>8s} {out['floor']['value'] * 1e3:>9.3f}"]
+    return "\n".join(lines)
 
 
 def free_port() -> int:
@@ -94,12 +172,14 @@ def run(seed: int = 1, validation: int = 50, state_dir: Path | None = None, as_j
         say(f"daemon on {endpoint}, state in {state}")
         session = zenoh.open(ZenohConfig(listen=[], connect=[endpoint]).to_zenoh())
         try:
+            verification = [RandomPlan(count=VERIFY_TARGETS, seed=seed + 2000, space="cartesian", regions="motta")]
             request = CampaignStart(calibration=[MottaPlan()],
                                     validation=[RandomPlan(count=validation, seed=seed + 1000)] if validation else [],
-                                    seed=seed, name="demo")
+                                    verification=verification, seed=seed, name="demo")
             try:
                 info = call(session, keys.key("motta", keys.CAMPAIGN_START), request, CampaignInfo, timeout=60.0)
-                say(f"campaign {info.id}: {info.total} poses (99 Motta calibration poses, {validation} validation)")
+                say(f"campaign {info.id}: {info.total} poses (99 Motta calibration poses, {validation} validation, "
+                    f"{VERIFY_TARGETS} verification targets x nominal + compensated)")
                 final = watch(session, "motta", info.id, as_json=False, quiet=as_json, until_paused=True)
                 results = call(session, keys.key("motta", keys.CAMPAIGN_RESULTS), ResultsRequest(campaign=info.id),
                                CampaignResults, timeout=30.0)
@@ -111,19 +191,15 @@ def run(seed: int = 1, validation: int = 50, state_dir: Path | None = None, as_j
         daemon.stop()
     if final.status != "done" or not final.statistics:
         raise DemoError(f"campaign {final.id} ended {final.status}: {final.reason}")
-    held_out = final.statistics.get("validation") or final.statistics["calibration"]
-    out = {
-        "before": {k: getattr(held_out["before"], k) for k in ("mean", "rms", "max", "std")},
-        "after": {k: getattr(held_out["after"], k) for k in ("mean", "rms", "max", "std")},
-        "poses": {"validation": held_out["after"].count, "measured": final.measured, "skipped": final.skipped},
-        "set": "validation" if "validation" in final.statistics else "calibration",
-        "results": final.result_dir,
-        "campaign": final.id,
-        "devices": "abb-s3 + romer emulators on pty serial links" if use_emulators else "sim drivers",
-        "identifiable": (results.report or {}).get("identifiable"),
-        "seconds": time.perf_counter() - started,
-    }
+    devices = "abb-s3 + romer emulators on pty serial links" if use_emulators else "sim drivers"
+    report = results.report or {}
+    details = {"identifiable": report.get("identifiable"), "condition_number": report.get("condition_number"),
+               "warnings": report.get("warnings", []),
+               "set": "validation" if "validation" in final.statistics else "calibration"}
+    out = uniform("motta", final, devices, time.perf_counter() - started, details)
+    for warning in details["warnings"]:
+        say(f"warning: {warning}")
     if not as_json:
-        print(f"held-out poses: mean error {out['before']['mean'] * 1e3:.3f} mm before -> "
-              f"{out['after']['mean'] * 1e3:.3f} mm after calibration; finished in {out['seconds']:.1f} s")
+        print(comparison(out))
+        print(f"finished in {out['seconds']:.1f} s")
     return out

@@ -36,7 +36,7 @@ from calsvc.core.errormodel import ErrorModel
 from calsvc.core.identify import IdentifyOptions
 from calsvc.core.observations import Observations
 from calsvc.core.stats import error_stats, position_errors
-from calsvc.demo import DemoError, free_port
+from calsvc.demo import VERIFY_TARGETS, DemoError, comparison, free_port, uniform
 
 
 @dataclass(frozen=True)
@@ -245,13 +245,16 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
         say(f"daemon on {endpoint}, state in {state}")
         session = zenoh.open(ZenohConfig(listen=[], connect=[endpoint]).to_zenoh())
         try:
+            # Fresh random configurations; their targets are the nominal model's m1 positions there.
             request = CampaignStart(calibration=[RandomPlan(count=n_cal, seed=seed)],
                                     validation=[RandomPlan(count=validation, seed=seed + 1000)],
+                                    verification=[RandomPlan(count=VERIFY_TARGETS, seed=seed + 2000)],
                                     seed=seed, name=f"demo {cell}")
             try:
                 info = call(session, keys.key(cell, keys.CAMPAIGN_START), request, CampaignInfo, timeout=60.0)
                 what = "rigid-body poses" if full_pose else "poses x 7 spheres"
-                say(f"campaign {info.id}: {n_cal} random calibration + {validation} validation {what}")
+                say(f"campaign {info.id}: {n_cal} random calibration + {validation} validation {what}, "
+                    f"{VERIFY_TARGETS} verification targets x nominal + compensated")
                 final = watch(session, cell, info.id, as_json=False, quiet=as_json, until_paused=True)
                 results = call(session, keys.key(cell, keys.CAMPAIGN_RESULTS),
                                ResultsRequest(campaign=info.id, observations=True), CampaignResults, timeout=60.0)
@@ -263,10 +266,13 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
         daemon.stop()
     if final.status != "done" or not final.statistics or results.report is None:
         raise DemoError(f"campaign {final.id} ended {final.status}: {final.reason}")
-    out = summarise(cell, world, results, final, full_pose, read_csv, repeats)
-    out["seconds"] = time.perf_counter() - started
+    details = summarise(cell, world, results, final, full_pose, read_csv, repeats)
+    out = uniform(cell, final, details.pop("devices"), time.perf_counter() - started, details)
+    for warning in results.report.get("warnings", []):
+        say(f"warning: {warning}")
     if not as_json:
-        print(table(out))
+        print(table(details))
+        print(comparison(out))
         print(f"finished in {out['seconds']:.1f} s")
     return out
 
@@ -336,7 +342,7 @@ def _spheres_per_pose(obs: Observations) -> dict[str, float]:
 
 
 def table(out: dict[str, Any]) -> str:
-    """The slides' result table next to ours, per-sphere errors and the floor, as text."""
+    """The slides' result table next to ours (model residuals), per-sphere errors and the floor, as text."""
     s, o, f = out["slides"], out["ours"], out["floor"]
     buf = io.StringIO()
     w = buf.write

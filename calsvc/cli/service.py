@@ -487,9 +487,7 @@ def print_summary(info: Any, console: Any) -> None:
         table = Table(title="position error (mm)")
         for col in ("set", "", "mean", "RMS", "max", "std", "n"):
             table.add_column(col, justify="left" if col in ("set", "") else "right")
-        labels = {"verification": {"before": "before (nominal moves, measured)",
-                                   "after": "verified (compensated moves, measured)",
-                                   "residual": "model residual at those moves"}}
+        labels = {"verification": {"before": "nominal moves", "after": "verified", "residual": "model residual"}}
         for s, phases in info.statistics.items():
             for phase in ("before", "after", "residual"):
                 if phase not in phases:

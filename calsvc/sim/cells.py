@@ -79,3 +79,21 @@ def preset(name: str, **overrides: Any) -> WorldConfig:
     data = dict(PRESETS[name])
     data.update(overrides)
     return WorldConfig.model_validate(data)
+
+
+DATASHEETS: dict[str, dict[str, Any]] = {
+    # Pose repeatability (ISO 9283 RP, m) of the robot and the instrument's stated accuracy (m) --
+    # the floor no calibration can beat. Sources in docs/guides/realism.md.
+    "motta": {"repeatability": 0.1 * _MM, "instrument": 0.087 * _MM},
+    "irb120": {"repeatability": 0.01 * _MM, "instrument": 0.027 * _MM},
+    "ensta-ur10e": {"repeatability": 0.05 * _MM, "instrument": 0.2 * _MM},
+    "ensta-panda": {"repeatability": 0.1 * _MM, "instrument": 0.2 * _MM},
+    "kr240": {"repeatability": 0.06 * _MM, "instrument": 0.042 * _MM},
+}
+
+
+def datasheet(name: str) -> dict[str, Any]:
+    """The data-sheet repeatability and instrument accuracy of a preset's cell (m)."""
+    if name not in DATASHEETS:
+        raise KeyError(f"no data sheet for cell preset {name!r}; presets: {', '.join(names())}")
+    return dict(DATASHEETS[name])
