@@ -141,3 +141,14 @@ def test_compensated_moves_are_measured_below_the_nominal_ones(tmp_path: Path) -
     assert len(nominal) == len(compensated) == 35
     delta = np.abs(np.array(nominal[0].q) - np.array(compensated[0].q)).max()
     assert 1e-6 < delta < 0.05
+    # The report shows the measured result beside the prediction, and the standard's tables.
+    from calsvc.report.data import load_result
+    from calsvc.report.html import render_report
+
+    rendered = render_report(load_result(Path(row.result_dir)), tmp_path / "report.html")
+    page = rendered.html.read_text()
+    assert "compensated moves, measured" in page and "ISO 9283 pose characteristics" in page
+    assert f"{stats['after']['mean'] * 1e3:.4f}" in page
+    assert any(p.name.endswith("-verification.png") for p in rendered.figures)
+    report = json.loads((Path(row.result_dir) / "report.json").read_text())
+    assert report["statistics"]["verification"]["after"] == stats["after"]

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
@@ -52,6 +53,14 @@ NOMINAL: Final = "verification-nominal"
 COMPENSATED: Final = "verification"
 SETS = (NOMINAL, COMPENSATED)
 PLAN_DOC = "verification-plan"
+VERIFICATION_JSON = "verification.json"
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write JSON atomically (a temporary sibling renamed into place)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
 
 
 # --- the calibrated model of a result directory ---------------------------------------------------
@@ -172,7 +181,15 @@ def phase(runner: Runner, result_dir: Path, summary: dict[str, Any]) -> dict[str
     if not run_poses(runner, COMPENSATED):
         return None
     figures = evaluate(runner.journal, runner.campaign, cal, next(iter(runner.config.markers)), runner.primary)
-    (result_dir / "verification.json").write_text(json.dumps(figures, indent=2) + "\n")
+    write_json(result_dir / VERIFICATION_JSON, figures)
+    report_path = result_dir / "report.json"
+    report = json.loads(report_path.read_text())
+    if "after" in figures["statistics"]:
+        report["statistics"]["verification"] = figures["statistics"]
+    report["verification"] = {k: figures[k] for k in ("mode", "targets", "measured")}
+    if figures.get("iso9283"):
+        report["iso9283"] = figures["iso9283"]
+    write_json(report_path, report)
     out = dict(summary)
     out["statistics"] = dict(summary.get("statistics", {}))
     if "after" in figures["statistics"]:
@@ -218,10 +235,12 @@ def evaluate(journal: Any, campaign: str, cal: Calibrated, marker: str, instrume
         expected = tgt @ frame[:3, :3].T + frame[:3, 3]
         err = position_errors(expected, measured)
         stats[phase_name] = _stats(err)
+        residual = position_errors(cal.marker_in_measurement(q, marker), measured)
         if phase_name == "after":
-            stats["residual"] = _stats(position_errors(cal.marker_in_measurement(q, marker), measured))
-        for i, e in zip(ids, err, strict=True):
-            per_pose.append({"pose": int(i), "set": pose_set, "region": regions.get(int(i), ""), "error": float(e)})
+            stats["residual"] = _stats(residual)
+        for i, e, r in zip(ids, err, residual, strict=True):
+            per_pose.append({"pose": int(i), "set": pose_set, "region": regions.get(int(i), ""), "error": float(e),
+                             "residual": float(r), "target": list(targets[int(i)][:3])})
         in_base = measured @ base_inv[:3, :3].T + base_inv[:3, 3]
         rot = None
         if quat is not None:

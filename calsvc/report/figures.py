@@ -45,6 +45,8 @@ def summary(data: ResultData) -> Figure | None:
     for ax, pose_set in zip(axes, stats, strict=True):
         x = np.arange(len(keys))
         for offset, phase, colour in ((-0.2, "before", BEFORE), (0.2, "after", AFTER)):
+            if phase not in stats[pose_set]:
+                continue
             values = [_stat(data.report, pose_set, phase, k) * MM for k in keys]
             bars = ax.bar(x + offset, values, 0.4, color=colour, label=phase)
             ax.bar_label(bars, fmt="%.3f", fontsize=7, padding=1)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from calsvc.report.data import ResultData
+from calsvc.report import verification
 from calsvc.report.figures import FIGURES, MM, FigureSpec, to_png
 
 CSS = """
@@ -44,9 +45,13 @@ def _table(head: list[str] | None, rows: list[list[str]], numeric_from: int = 1)
 def statistics_table(report: dict[str, Any]) -> str:
     rows = []
     for pose_set, phases in report["statistics"].items():
-        for phase in ("before", "after"):
+        for phase in ("before", "after", "residual"):
+            if phase not in phases:
+                continue
             st = phases[phase]
-            rows.append([html.escape(pose_set), phase, *(f"{st[k] * MM:.4f}" for k in ("mean", "rms", "max", "std")),
+            label = {"verification": {"before": "nominal moves (measured)", "after": "verified (measured)",
+                                      "residual": "model residual"}}.get(pose_set, {}).get(phase, phase)
+            rows.append([html.escape(pose_set), label, *(f"{st[k] * MM:.4f}" for k in ("mean", "rms", "max", "std")),
                          str(st["count"])])
     return _table(["set", "", "mean (mm)", "RMS (mm)", "max (mm)", "std (mm)", "n"], rows, numeric_from=2)
 
@@ -115,7 +120,7 @@ def render_report(data: ResultData, out: Path | str,
     out.parent.mkdir(parents=True, exist_ok=True)
     figures: dict[str, str] = {}
     written: list[Path] = []
-    for spec in FIGURES:
+    for spec in (*FIGURES, verification.FIGURE):
         if on_step is not None:
             on_step(spec.title)
         fig = spec.draw(data)
@@ -135,6 +140,7 @@ def render_report(data: ResultData, out: Path | str,
     body += ["<h2>Accuracy</h2>", statistics_table(report), figures.get("summary", "")]
     for slug in ("histograms", "per-pose", "workspace"):
         body.append(figures.get(slug, ""))
+    body.append(verification.section(data, figures.get("verification", "")))
     body += ["<h2>Parameters</h2>", parameter_table(report), figures.get("parameters", ""),
              "<h3>Strong correlations</h3>", correlation_table(report),
              "<h2>Identifiability</h2>", identifiability_section(report)]
@@ -149,4 +155,4 @@ def render_report(data: ResultData, out: Path | str,
 
 def steps() -> int:
     """How many ``on_step`` calls a render makes (for a progress bar's total)."""
-    return len(FIGURES) + 1
+    return len(FIGURES) + 2
