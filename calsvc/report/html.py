@@ -10,8 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from calsvc.report.data import ResultData
 from calsvc.report import verification
+from calsvc.report.data import ResultData
 from calsvc.report.figures import FIGURES, MM, FigureSpec, to_png
 
 CSS = """
