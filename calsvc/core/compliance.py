@@ -96,11 +96,11 @@ class CompliantErrorModel(ErrorModel):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.torques is None:
-            raise ValueError("a compliant model needs gravity torques (GravityTorques(chain, ...))")
         wanted = self.compliant
         if wanted is None:
             wanted = tuple(j.name for j in self.chain.joints if j.kind == "revolute")
+        if self.torques is None and wanted:
+            raise ValueError("a compliant model needs gravity torques (GravityTorques(chain, ...))")
         known = self.chain.joint_names
         unknown = [n for n in wanted if n not in known]
         if unknown:
@@ -114,7 +114,8 @@ class CompliantErrorModel(ErrorModel):
 
     def kinds(self) -> list[str]:
         base = super().kinds()
-        return [("compliance" if i >= self.geometric_size else k) for i, k in enumerate(base)]
+        columns = set(self.compliance_columns.values())
+        return [("compliance" if i in columns else k) for i, k in enumerate(base)]
 
     def compliance(self, x: Array) -> dict[str, float]:
         return {self.chain.joints[j].name: float(x[c]) for j, c in self.compliance_columns.items()}
@@ -130,20 +131,46 @@ class CompliantErrorModel(ErrorModel):
 
     def deflection(self, x: Array, q: Array) -> Array:
         """Joint deflections (P, N) c_j tau_j(q) at joint values q (P, N)."""
-        tau = self.gravity(np.atleast_2d(q))
-        out = np.zeros_like(tau)
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        out = np.zeros_like(q)
+        if not self.compliance_columns:
+            return out
+        tau = self.gravity(q)
         for j, c in self.compliance_columns.items():
             out[:, j] = x[c] * tau[:, j]
         return out
 
+    def joint_terms(self, q: Array) -> list[tuple[int, int, Array]]:
+        """The model's joint-output terms at commanded joints q (P, N): (column, joint, basis (P,)).
+
+        The joint output is ``q_j + sum x[column] * basis`` over the terms of joint j; subclasses
+        add their own terms (:mod:`calsvc.core.cyclic`).
+        """
+        if not self.compliance_columns:
+            return []
+        tau = self.gravity(q)
+        return [(c, j, tau[:, j]) for j, c in self.compliance_columns.items()]
+
+    def joint_error(self, x: Array, q: Array) -> Array:
+        """Joint output minus command (P, N) at commanded joints q (P, N): every joint-output term."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        out = np.zeros_like(q)
+        for c, j, basis in self.joint_terms(q):
+            out[:, j] += x[c] * basis
+        return out
+
     def _evaluate(self, x: Array, obs: Observations, jacobian: bool, joints: bool = True) -> tuple[Array, Array]:
         x = np.asarray(x, dtype=float)
-        tau = self.gravity(obs.q)
-        deflected = dataclasses.replace(obs, q=obs.q + self.deflection(x, obs.q))
-        poses, jac = super()._evaluate(x, deflected, jacobian)  # every column: compliance needs the joints
+        terms = self.joint_terms(obs.q)
+        delta = np.zeros_like(obs.q)
+        for c, j, basis in terms:
+            delta[:, j] += x[c] * basis
+        deflected = dataclasses.replace(obs, q=obs.q + delta)
+        poses, jac = super()._evaluate(x, deflected, jacobian)  # every column: joint terms need the joints
         if jacobian:
-            for j, c in self.compliance_columns.items():
-                jac[:, :, c] = jac[:, :, 6 + 6 * j + 5] * tau[:, j, None]
+            # A joint's q0 column is the derivative with respect to its output angle.
+            for c, j, basis in terms:
+                jac[:, :, c] = jac[:, :, 6 + 6 * j + 5] * basis[:, None]
         return poses, jac
 
 
@@ -170,7 +197,7 @@ def calibrate_compliant(
 
 
 def deflection_function(result: CalibrationResult) -> Callable[[Array], Array] | None:
-    """Joint deflections q (P, N) -> (P, N) of a compliant calibration (None for a geometric one).
+    """Joint output errors q (P, N) -> (P, N) of a compliant (or cyclic) calibration (None for a geometric one).
 
     Pass it as :class:`calsvc.core.compensation.CompensationModel`'s ``deflection``.
     """
@@ -180,6 +207,6 @@ def deflection_function(result: CalibrationResult) -> Callable[[Array], Array] |
     x = result.x.copy()
 
     def deflection(q: Array) -> Array:
-        return model.deflection(x, q)
+        return model.joint_error(x, q)
 
     return deflection

@@ -1,0 +1,333 @@
+"""Model levels and their choice by cross-validation.
+
+Levels, from the simplest (each contains the one before):
+
+- ``nominal``    the nominal kinematics, only the instrument->base transform fitted;
+- ``frame``      + the markers' offsets on the tool;
+- ``offsets``    + the joints' zero offsets;
+- ``geometric``  every identifiable geometric parameter (:mod:`calsvc.core.errormodel`);
+- ``compliance`` + one compliance per revolute joint under gravity and payload
+  (:mod:`calsvc.core.compliance`);
+- ``cyclic``     + cyclic joint errors once and twice per revolution (:mod:`calsvc.core.cyclic`).
+
+:func:`select_model` fits every level on all the poses with :func:`calsvc.core.identify.calibrate`
+and scores it by k-fold cross-validation split by pose (every row of a pose in the same fold).
+The folds are not refitted from scratch: each fold's fit is the Gauss-Newton step from the
+all-pose solution on the other folds' rows (the linearised k-fold estimate, exact for a linear
+model and within a few per cent here, where the errors are small). The chosen level is the
+simplest whose CV RMS is within one standard error of the best (the one-standard-error rule);
+when that is ``nominal``, calibration did not help and the result says so.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from calsvc.core.chain import SerialChain
+from calsvc.core.compliance import CompliantErrorModel
+from calsvc.core.cyclic import CyclicErrorModel
+from calsvc.core.errormodel import ErrorModel
+from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate
+from calsvc.core.observations import Observations
+from calsvc.core.se3 import Array
+
+LEVELS: tuple[str, ...] = ("nominal", "frame", "offsets", "geometric", "compliance", "cyclic")
+DESCRIPTIONS: dict[str, str] = {
+    "nominal": "nominal kinematics, base fitted",
+    "frame": "+ marker offsets",
+    "offsets": "+ joint offsets",
+    "geometric": "full geometric",
+    "compliance": "+ joint compliance",
+    "cyclic": "+ cyclic joint errors (1x, 2x)",
+}
+GEOMETRIC_LEVELS = ("nominal", "frame", "offsets", "geometric")
+
+
+def _matches(name: str, patterns: Sequence[str]) -> bool:
+    return any(name == p or (p.endswith(".") and name.startswith(p)) for p in patterns)
+
+
+def level_model_factory(
+    level: str, chain: SerialChain, observations: Observations, marker0: Mapping[str, Array],
+    torques: Callable[[Array], Array] | None,
+) -> Callable[[Array], ErrorModel]:
+    """``base0 -> model`` for a level (the geometric model for the first four)."""
+    markers = observations.markers
+    full = observations.full_pose
+    starts = dict(marker0)
+    if level in GEOMETRIC_LEVELS:
+        return lambda b0: ErrorModel(chain, markers, base0=b0, marker0=starts, full_pose=full)
+    if level == "compliance":
+        if torques is None:
+            raise ValueError("the compliance level needs gravity torques")
+        return lambda b0: CompliantErrorModel(chain, markers, base0=b0, marker0=starts, full_pose=full,
+                                              torques=torques)
+    if level == "cyclic":
+        comp = None if torques is not None else ()
+        return lambda b0: CyclicErrorModel(chain, markers, base0=b0, marker0=starts, full_pose=full,
+                                           torques=torques, compliant=comp)
+    raise ValueError(f"unknown model level {level!r}; levels: {', '.join(LEVELS)}")
+
+
+def level_free(level: str, names: Sequence[str], chain: SerialChain, free: tuple[str, ...] | None
+               ) -> tuple[str, ...] | None:
+    """The parameter names a level may identify (intersected with the user's ``free``), None for all."""
+    patterns: tuple[str, ...] | None
+    if level == "nominal":
+        patterns = ("base.",)
+    elif level == "frame":
+        patterns = ("base.", "marker.")
+    elif level == "offsets":
+        patterns = ("base.", "marker.", *(f"{j.name}.q0" for j in chain.joints))
+    else:
+        patterns = None
+    if patterns is None and free is None:
+        return None
+    allowed = [n for n in names if (patterns is None or _matches(n, patterns)) and (free is None or _matches(n, free))]
+    return tuple(allowed)
+
+
+def fit_level(
+    level: str, chain: SerialChain, observations: Observations, validation: Observations | None = None,
+    marker0: Mapping[str, Array] | None = None, base0: Array | None = None,
+    options: IdentifyOptions | None = None, torques: Callable[[Array], Array] | None = None,
+) -> CalibrationResult:
+    """:func:`calibrate` at one model level."""
+    opts = options or IdentifyOptions()
+    starts = dict(marker0 or {})
+    factory = level_model_factory(level, chain, observations, starts, torques)
+    names = factory(np.eye(4)).names
+    free = level_free(level, names, chain, opts.free)
+    return calibrate(chain, observations, validation, marker0=starts, base0=base0,
+                     options=replace(opts, free=free), model_factory=factory)
+
+
+@dataclass
+class LevelScore:
+    level: str
+    parameters: int
+    cv_rms: float
+    """Cross-validated held-out RMS position error (m); inf when the level could not be fitted."""
+    cv_se: float
+    """Its standard error (m): the spread of the per-fold RMS over sqrt(folds)."""
+    fold_rms: list[float]
+    fit_rms: float
+    """RMS position error (m) of the all-pose fit on its own poses."""
+    result: CalibrationResult | None = None
+    note: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        finite = bool(np.isfinite(self.cv_rms))
+        return {"level": self.level, "description": DESCRIPTIONS[self.level], "parameters": self.parameters,
+                "cv_rms": self.cv_rms if finite else None, "cv_se": self.cv_se if finite else None,
+                "fit_rms": self.fit_rms if np.isfinite(self.fit_rms) else None, "note": self.note}
+
+
+@dataclass
+class Selection:
+    chosen: str
+    scores: list[LevelScore]
+    folds: int
+    seconds: float
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def result(self) -> CalibrationResult:
+        for s in self.scores:
+            if s.level == self.chosen and s.result is not None:
+                return s.result
+        raise LookupError(f"no fit for level {self.chosen!r}")
+
+    @property
+    def calibration_helped(self) -> bool:
+        return self.chosen != "nominal"
+
+    def score(self, level: str) -> LevelScore:
+        for s in self.scores:
+            if s.level == level:
+                return s
+        raise KeyError(level)
+
+    def report(self) -> dict[str, Any]:
+        return {"chosen": self.chosen, "folds": self.folds, "rule": "simplest level within one standard error "
+                "of the best cross-validated RMS", "calibration_helped": self.calibration_helped,
+                "levels": [s.as_dict() for s in self.scores], "seconds": self.seconds}
+
+
+def pose_folds(pose: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
+    """A fold index per row: poses shuffled (seeded) and dealt into ``folds`` groups."""
+    ids = np.unique(pose)
+    if folds < 2:
+        raise ValueError("cross-validation needs at least 2 folds")
+    k = min(folds, len(ids))
+    order = np.random.default_rng(seed).permutation(len(ids))
+    fold_of = np.empty(len(ids), dtype=int)
+    fold_of[order] = np.arange(len(ids)) % k
+    lookup = dict(zip(ids.tolist(), fold_of.tolist(), strict=True))
+    return np.array([lookup[p] for p in pose.tolist()])
+
+
+def _weights(obs: Observations, options: IdentifyOptions) -> Array:
+    """Row weights (1/sigma) as :func:`calibrate` applies them, one per residual component."""
+    sigma = obs.sigma if obs.sigma is not None else np.full(obs.rows, options.default_sigma)
+    sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, options.default_sigma)
+    if obs.full_pose:
+        w = np.column_stack([np.repeat(1.0 / sigma[:, None], 3, 1), np.full((obs.rows, 3), 1.0 / options.angular_sigma)])
+    else:
+        w = np.repeat(1.0 / sigma[:, None], 3, 1)
+    result: Array = w.reshape(-1)
+    return result
+
+
+def linearised_cv(
+    result: CalibrationResult, obs: Observations, fold: np.ndarray, options: IdentifyOptions,
+) -> list[float]:
+    """Held-out RMS position error (m) per fold, each fold predicted by the Gauss-Newton refit on the others.
+
+    ``fold`` is each row's fold index (rows of one pose share it). The refit starts at the
+    all-pose solution and moves its identified parameters only.
+    """
+    model, x = result.model, result.x
+    kept = list(result.identifiability.kept)
+    angular = 1.0 if obs.full_pose else 0.0
+    r, jac = model.residuals_and_jacobian(x, obs, angular)
+    per_row = 6 if obs.full_pose else 3
+    w = _weights(obs, options)
+    rw = r * w
+    jw = jac[:, kept] * w[:, None]
+    scale = np.linalg.norm(jw, axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    js = jw / scale
+    row_of = np.repeat(np.arange(obs.rows), per_row)
+    position = np.tile(np.arange(per_row) < 3, obs.rows)
+    a_all = js.T @ js
+    g_all = js.T @ rw
+    out: list[float] = []
+    for f in np.unique(fold):
+        held = fold[row_of] == f
+        a = a_all - js[held].T @ js[held]
+        g = g_all - js[held].T @ rw[held]
+        try:
+            step = np.linalg.solve(a, -g)
+        except np.linalg.LinAlgError:
+            step = np.linalg.lstsq(a, -g, rcond=None)[0]
+        if not np.all(np.isfinite(step)):
+            out.append(float("inf"))
+            continue
+        # Held-out position errors after the step, unweighted (metres).
+        sel = held & position
+        e = r[sel] + jac[np.ix_(sel, kept)] @ (step / scale)
+        out.append(float(np.sqrt(np.mean(np.sum(e.reshape(-1, 3) ** 2, axis=1)))))
+    return out
+
+
+def _rms_error(result: CalibrationResult, obs: Observations) -> float:
+    e = result.predict(obs) - obs.position
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+
+
+def choose(scores: Sequence[LevelScore]) -> str:
+    """The simplest level (in the order given) within one standard error of the best CV RMS."""
+    finite = [s for s in scores if np.isfinite(s.cv_rms)]
+    if not finite:
+        raise InsufficientData("no model level could be fitted to these poses")
+    best = min(finite, key=lambda s: s.cv_rms)
+    threshold = best.cv_rms + best.cv_se
+    for s in scores:
+        if np.isfinite(s.cv_rms) and s.cv_rms <= threshold:
+            return s.level
+    return best.level
+
+
+def select_model(
+    chain: SerialChain,
+    observations: Observations,
+    validation: Observations | None = None,
+    marker0: Mapping[str, Array] | None = None,
+    base0: Array | None = None,
+    options: IdentifyOptions | None = None,
+    torques: Callable[[Array], Array] | None = None,
+    levels: Sequence[str] = LEVELS,
+    folds: int = 5,
+    seed: int = 0,
+) -> Selection:
+    """Fit every level, score each by k-fold CV (by pose), choose by the one-standard-error rule.
+
+    Without ``torques`` the compliance level is skipped and the cyclic level has no compliance.
+    Levels beyond ``frame`` that the poses cannot identify are reported and skipped.
+    """
+    started = time.perf_counter()
+    opts = options or IdentifyOptions()
+    unknown = [lv for lv in levels if lv not in LEVELS]
+    if unknown or not levels:
+        raise ValueError(f"unknown model levels {unknown}; levels: {', '.join(LEVELS)}")
+    ordered = [lv for lv in LEVELS if lv in levels]
+    obs = observations
+    fold = pose_folds(obs.pose, folds, seed)
+    k = len(np.unique(fold))
+    fits: dict[str, CalibrationResult] = {}
+    notes: dict[str, str] = {}
+    for level in ordered:
+        if level == "compliance" and torques is None:
+            notes[level] = "skipped: no gravity model"
+            continue
+        try:
+            fits[level] = fit_level(level, chain, obs, validation, marker0, base0, opts, torques)
+        except InsufficientData as exc:
+            if level in ("nominal", "frame"):
+                raise
+            notes[level] = f"not identifiable from these poses ({exc})"
+    # Score every level on the same rows: those no fit calls an outlier.
+    outlier = np.zeros(obs.rows, dtype=bool)
+    for fit in fits.values():
+        if fit.outliers.shape == (obs.rows,):
+            outlier |= fit.outliers
+    clean = obs.subset(~outlier) if outlier.any() and (~outlier).sum() > 0 else obs
+    clean_fold = fold[~outlier] if clean is not obs else fold
+    scores: list[LevelScore] = []
+    for level in ordered:
+        fit = fits.get(level)
+        if fit is None:
+            scores.append(LevelScore(level, 0, float("inf"), float("inf"), [], float("nan"), None, notes[level]))
+            continue
+        per_fold = linearised_cv(fit, clean, clean_fold, opts)
+        arr = np.array(per_fold)
+        finite = bool(np.all(np.isfinite(arr)))
+        if finite:
+            held = np.array([np.sum(clean_fold == f) for f in np.unique(clean_fold)], dtype=float)
+            cv = float(np.sqrt(np.sum(arr**2 * held) / np.sum(held)))
+            se = float(np.std(arr, ddof=1) / np.sqrt(len(arr))) if len(arr) > 1 else 0.0
+        else:
+            cv = se = float("inf")
+        scores.append(LevelScore(level, fit.identifiability.rank, cv, se, per_fold, _rms_error(fit, clean), fit,
+                                 notes.get(level, "")))
+    chosen = choose(scores)
+    selection = Selection(chosen, scores, k, time.perf_counter() - started)
+    selection.warnings.extend(selection_warnings(selection, obs, validation))
+    return selection
+
+
+def selection_warnings(selection: Selection, obs: Observations, validation: Observations | None) -> list[str]:
+    """What a user must hear about the choice: no gain over nominal, few poses, validation worse."""
+    out: list[str] = []
+    chosen = selection.score(selection.chosen)
+    if selection.chosen == "nominal" and len(selection.scores) > 1:
+        nominal = chosen.cv_rms
+        out.append(f"no model level beats the nominal model in cross-validation (nominal {nominal * 1e3:.3f} mm "
+                   "held-out RMS): calibration did not help; returning the nominal model with the fitted base")
+    n_poses = obs.n_poses
+    if n_poses < 3 * chosen.parameters:
+        out.append(f"{n_poses} poses for {chosen.parameters} parameters (fewer than 3 poses per parameter): "
+                   "the fit may follow the noise; measure more poses")
+    result = chosen.result
+    if result is not None and "validation" in result.statistics:
+        st = result.statistics["validation"]
+        if st["after"].rms > st["before"].rms:
+            out.append(f"validation RMS after calibration ({st['after'].rms * 1e3:.3f} mm) is worse than before "
+                       f"({st['before'].rms * 1e3:.3f} mm): the model does not generalise to the validation poses")
+    return out
