@@ -9,9 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
+from calsvc.cli import levels
 from calsvc.cli.main import UsageError, busy
 from calsvc.core.frames import fit_sphere
-from calsvc.core.identify import IdentifyOptions, InsufficientData, calibrate
+from calsvc.core.identify import IdentifyOptions, InsufficientData
 from calsvc.io.models import load_model
 from calsvc.io.observations import InputError, read_csv
 from calsvc.io.results import write_result_dir
@@ -35,6 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--sigma", type=float, default=50e-6,
                    help="position 1-sigma in metres for rows without a sigma column (default 5e-5)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    levels.add_options(p)
     p.set_defaults(func=run_identify)
 
     s = sub.add_parser("sphere-fit", help="centre of a flange/SMR from points measured over reorientations")
@@ -71,19 +73,23 @@ def run_identify(args: argparse.Namespace) -> int:
     options = IdentifyOptions(loss=args.loss, default_sigma=args.sigma)
     try:
         with busy(f"identifying {source.chain.name} from {cal.n_poses} poses", quiet=args.json):
-            result = calibrate(source.chain, cal, val, marker0=markers, options=options)
+            fitted = levels.identify_level(args, source, cal, val, markers, options)
     except InsufficientData as exc:
         raise InputError(f"{args.observations}: {exc}") from exc
     regions = {"calibration": read_regions(args.observations)}
     if args.validation:
         regions["validation"] = read_regions(args.validation)
-    out = write_result_dir(result, source.urdf, args.out, extra={"model_source": source.origin},
-                           observations=(cal, val), regions=regions)
-    report = result.report()
+    result = fitted.result
+    extra = {"model_source": source.origin} | fitted.report_extra(source.chain.name)
+    out = write_result_dir(result, source.urdf, args.out, extra=extra, observations=(cal, val), regions=regions,
+                           files=fitted.files(source.chain.name))
+    report = result.report() | extra
     if args.json:
         json.dump(report | {"results": str(out)}, sys.stdout, indent=2)
         print()
         return 0
+    if fitted.selection is not None:
+        levels.print_selection(fitted.selection)
     print_summary(report, out)
     return 0
 

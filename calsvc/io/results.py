@@ -43,9 +43,11 @@ def _markers_in_tip_link(result: CalibrationResult) -> dict[str, Any]:
 def write_result_dir(result: CalibrationResult, source_urdf: str, out: Path | str,
                      extra: dict[str, Any] | None = None,
                      observations: tuple[Observations, Observations | None] | None = None,
-                     regions: Mapping[str, Mapping[int, str]] | None = None) -> Path:
+                     regions: Mapping[str, Mapping[int, str]] | None = None,
+                     files: Mapping[str, str] | None = None) -> Path:
     """Write DIR/{robot.urdf, cell.urdf, report.json} and, given the observations, DIR/errors.csv
-    (every observation's error before and after, with its pose's region label, for reports)."""
+    (every observation's error before and after, with its pose's region label, for reports);
+    ``files`` are more files (name -> text) written with them, e.g. model.json."""
     from calsvc.report.errors import write_errors_csv
 
     out = Path(out)
@@ -57,6 +59,8 @@ def write_result_dir(result: CalibrationResult, source_urdf: str, out: Path | st
         (tmp / "robot.urdf").write_text(robot_xml)
         (tmp / "cell.urdf").write_text(cell_xml)
         (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+        for name, text in (files or {}).items():
+            (tmp / name).write_text(text)
         if observations is not None:
             write_errors_csv(tmp, result, *observations, regions=regions)
         if out.exists():
