@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calsvc.core.chain import SerialChain
 from calsvc.core.compliance import CompliantErrorModel
 from calsvc.core.identify import CalibrationResult, IdentifyOptions, calibrate
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
-from calsvc.core.chain import SerialChain
 
 HARMONIC_LEAVES = ("c", "s")
 

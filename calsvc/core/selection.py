@@ -324,9 +324,9 @@ def selection_warnings(selection: Selection, obs: Observations, validation: Obse
     if n_poses < 3 * chosen.parameters:
         out.append(f"{n_poses} poses for {chosen.parameters} parameters (fewer than 3 poses per parameter): "
                    "the fit may follow the noise; measure more poses")
-    result = chosen.result
-    if result is not None and "validation" in result.statistics:
-        st = result.statistics["validation"]
+    fit = chosen.result
+    if fit is not None and "validation" in fit.statistics:
+        st = fit.statistics["validation"]
         if st["after"].rms > st["before"].rms:
             out.append(f"validation RMS after calibration ({st['after'].rms * 1e3:.3f} mm) is worse than before "
                        f"({st['before'].rms * 1e3:.3f} mm): the model does not generalise to the validation poses")

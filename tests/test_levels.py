@@ -1,0 +1,149 @@
+"""Model levels and their choice by cross-validation, against simulated worlds with known truth.
+
+The worlds are calsvc.sim's (their errors are drawn as perturbed placements, gravity deflection
+and reducer transmission errors, never through calsvc.core.errormodel).
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+
+from calsvc.core.compliance import GravityTorques
+from calsvc.core.identify import IdentifyOptions
+from calsvc.core.selection import LEVELS, LevelScore, choose, fit_level, pose_folds, select_model
+from calsvc.sim.world import World
+from tests.worlddata import collect, nominal_markers, rms, world_config
+
+SIGMA = 10e-6
+PAYLOAD = 30.0
+QUIET = dict(translation=0.0, rotation=0.0, joint_offset=0.0, compliance=0.0, marker_error=0.0, repeatability=0.0,
+             encoder_resolution=0.0)
+GEOMETRY = dict(marker_error=0.5e-3, joint_offset=1e-3, translation=0.3e-3, rotation=0.3e-3)
+# The errors of each level's world: the level itself and everything below it.
+WORLDS = {
+    "frame": dict(QUIET, marker_error=0.5e-3),
+    "offsets": dict(QUIET, marker_error=0.5e-3, joint_offset=1e-3),
+    "geometric": dict(QUIET, **GEOMETRY),
+    "compliance": dict(QUIET, **GEOMETRY, compliance=2e-6),
+    "cyclic": dict(QUIET, **GEOMETRY, compliance=2e-6, cyclic_1x=2e-4, cyclic_2x=2e-4),
+}
+
+
+@cache
+def _world(level: str, poses: int = 80) -> tuple[World, object, object, object, object]:
+    world = World(world_config("motta", seed=2, noise=SIGMA, payload=PAYLOAD, **WORLDS[level]))
+    cal, _ = collect(world, poses, 1)
+    fresh, fresh_true = collect(world, 200, 2)
+    return world, cal, fresh, fresh_true, GravityTorques(world.nominal, payload=PAYLOAD)
+
+
+@pytest.mark.parametrize("level", list(WORLDS))
+def test_each_level_reaches_the_floor_of_its_own_world_and_the_level_below_does_not(level: str) -> None:
+    world, cal, fresh, fresh_true, torques = _world(level)
+    opts = IdentifyOptions(default_sigma=SIGMA)
+    below = LEVELS[LEVELS.index(level) - 1]
+    fits = {lv: fit_level(lv, world.nominal, cal, marker0=nominal_markers(world), options=opts, torques=torques)
+            for lv in (below, level)}
+    held = {lv: rms(r.predict(fresh), fresh_true) for lv, r in fits.items()}  # type: ignore[arg-type]
+    # The right model is noise-limited (80 poses of 10 um noise: a few um); the one below is not.
+    assert held[level] < 1.5 * SIGMA, held
+    assert held[below] > 10 * held[level], held
+
+
+def test_cyclic_level_identifies_the_reducers_amplitude_and_phase() -> None:
+    world, cal, _, _, torques = _world("cyclic")
+    res = fit_level("cyclic", world.nominal, cal, marker0=nominal_markers(world),
+                    options=IdentifyOptions(default_sigma=SIGMA), torques=torques)
+    est = {p.name: p for p in res.parameters}
+    tr = world.transmission
+    checked = 0
+    for j in (1, 2):  # joint2, joint3: big lever arms, well determined
+        name = world.nominal.joints[j].name
+        truth = {"a1c": tr.a1[j] * np.sin(tr.phi1[j]), "a1s": tr.a1[j] * np.cos(tr.phi1[j]),
+                 "a2c": tr.a2[j] * np.sin(tr.phi2[j]), "a2s": tr.a2[j] * np.cos(tr.phi2[j])}
+        for leaf, value in truth.items():
+            p = est[f"{name}.{leaf}"]
+            assert p.unit == "rad"
+            assert abs(p.value - value) < max(5 * p.std, 10e-6), (p.name, p.value, value, p.std)
+            checked += 1
+    assert checked == 8
+
+
+def test_auto_picks_the_level_of_the_world() -> None:
+    for level in ("geometric", "cyclic"):
+        world, cal, _, _, torques = _world(level)
+        sel = select_model(world.nominal, cal, marker0=nominal_markers(world),
+                           options=IdentifyOptions(default_sigma=SIGMA), torques=torques)
+        assert sel.chosen == level, [(s.level, s.cv_rms, s.cv_se) for s in sel.scores]
+        assert [s.level for s in sel.scores] == list(LEVELS)
+        assert sel.result.identifiability.rank == sel.score(level).parameters
+        assert sel.calibration_helped and not any("beats the nominal" in w for w in sel.warnings)
+
+
+def test_twenty_noisy_poses_do_not_get_the_full_model() -> None:
+    """Mocap-like 0.5 mm noise on 20 poses of a robot with ~1 mm errors: the full models overfit."""
+    world = World(world_config("motta", seed=4, noise=0.5e-3, payload=PAYLOAD, translation=0.2e-3, rotation=0.2e-3,
+                               joint_offset=0.5e-3, compliance=0.0, marker_error=0.5e-3))
+    cal, _ = collect(world, 20, 3)
+    fresh, fresh_true = collect(world, 200, 4)
+    sel = select_model(world.nominal, cal, marker0=nominal_markers(world),
+                       options=IdentifyOptions(default_sigma=0.5e-3), torques=GravityTorques(world.nominal, payload=PAYLOAD))
+    assert sel.chosen in ("nominal", "frame", "offsets"), [(s.level, s.cv_rms, s.cv_se) for s in sel.scores]
+    # ... and the choice is no worse on fresh poses than the nominal model.
+    chosen = rms(sel.result.predict(fresh), fresh_true)
+    nominal = rms(sel.score("nominal").result.predict(fresh), fresh_true)  # type: ignore[union-attr]
+    assert chosen <= nominal
+    assert sel.score("cyclic").cv_rms > 2 * sel.score(sel.chosen).cv_rms  # 55 parameters on 20 poses: overfit
+    assert any("fewer than 3 poses per parameter" in w for w in sel.warnings) or sel.chosen == "nominal"
+
+
+def test_linearised_folds_match_refitting_each_fold() -> None:
+    """The CV estimate (a Gauss-Newton step from the all-pose fit) against real refits of each fold."""
+    world, cal, _, _, torques = _world("compliance", poses=40)
+    opts = IdentifyOptions(default_sigma=SIGMA)
+    m0 = nominal_markers(world)
+    sel = select_model(world.nominal, cal, marker0=m0, options=opts, torques=torques,
+                       levels=("geometric", "compliance"), folds=4)
+    fold = pose_folds(cal.pose, 4)  # type: ignore[attr-defined]
+    for level in ("geometric", "compliance"):
+        refit = []
+        for f in range(4):
+            train, held = cal.subset(fold != f), cal.subset(fold == f)  # type: ignore[attr-defined]
+            r = fit_level(level, world.nominal, train, marker0=m0, options=opts, torques=torques)
+            refit.append(rms(r.predict(held), held.position))
+        estimate = sel.score(level).fold_rms
+        np.testing.assert_allclose(estimate, refit, rtol=0.1)
+
+
+def test_folds_split_by_pose_and_the_one_standard_error_rule() -> None:
+    pose = np.repeat(np.arange(23), 3)
+    fold = pose_folds(pose, 5, seed=1)
+    for p in range(23):
+        assert len(set(fold[pose == p])) == 1  # every row of a pose in one fold
+    sizes = np.bincount(fold[::3])
+    assert sizes.max() - sizes.min() <= 1 and len(sizes) == 5
+
+    def s(level: str, cv: float, se: float) -> LevelScore:
+        return LevelScore(level, 1, cv, se, [], 0.0)
+
+    # Best is cyclic (1.00 +- 0.05); geometric is within one s.e.: the simpler one wins.
+    assert choose([s("nominal", 3.0, 0.1), s("geometric", 1.04, 0.05), s("cyclic", 1.0, 0.05)]) == "geometric"
+    assert choose([s("nominal", 3.0, 0.1), s("geometric", 1.06, 0.05), s("cyclic", 1.0, 0.05)]) == "cyclic"
+    assert choose([s("nominal", 1.0, 0.1), s("geometric", 0.95, 0.02)]) == "geometric"
+    assert choose([s("nominal", 1.0, 0.1), s("geometric", 0.99, 0.02), s("cyclic", float("inf"), float("inf"))]) \
+        == "nominal"
+
+
+def test_nominal_is_returned_and_said_when_nothing_helps() -> None:
+    """A robot exactly at its nominal, markers known, big noise: no level beats base-only in CV."""
+    world = World(world_config("motta", seed=6, noise=1e-3, **QUIET))
+    cal, _ = collect(world, 25, 5)
+    sel = select_model(world.nominal, cal, marker0=nominal_markers(world),
+                       options=IdentifyOptions(default_sigma=1e-3), levels=("nominal", "frame", "offsets", "geometric"))
+    assert sel.chosen == "nominal", [(s.level, s.cv_rms, s.cv_se) for s in sel.scores]
+    assert not sel.calibration_helped
+    assert any("no model level beats the nominal model" in w for w in sel.warnings)
+    assert sel.result.identifiability.kept_names == [f"base.{c}" for c in ("tx", "ty", "tz", "rx", "ry", "rz")]
