@@ -284,9 +284,9 @@ def select_model(
             notes[level] = f"not identifiable from these poses ({exc})"
     # Score every level on the same rows: those no fit calls an outlier.
     outlier = np.zeros(obs.rows, dtype=bool)
-    for fit in fits.values():
-        if fit.outliers.shape == (obs.rows,):
-            outlier |= fit.outliers
+    for each in fits.values():
+        if each.outliers.shape == (obs.rows,):
+            outlier |= each.outliers
     clean = obs.subset(~outlier) if outlier.any() and (~outlier).sum() > 0 else obs
     clean_fold = fold[~outlier] if clean is not obs else fold
     scores: list[LevelScore] = []
