@@ -48,6 +48,7 @@ COMMAND_MODULES = [
     "calsvc.cli.design",
     "calsvc.cli.compensate",
     "calsvc.cli.regional",
+    "calsvc.cli.predict",
 ]
 """Every command module. One whose commands are not in ``COMMANDS`` is imported eagerly (slow but correct)."""
 
