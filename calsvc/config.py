@@ -125,6 +125,9 @@ class MeasureConfig(_Model):
     remeasure: int = Field(default=2, ge=0, description="re-measurements of a rejected pose before skipping it")
     settle_timeout: float = Field(default=60.0, gt=0, description="seconds a move may take to settle")
     settle_delay: float = Field(default=0.0, ge=0, description="extra seconds to wait after settling")
+    device_timeout: float = Field(
+        default=30.0, gt=0, le=3600, description="deadline of any one device call (move, read, measure, a "
+        "settle chunk): past it the device is declared faulted and the campaign pauses with the reason")
 
 
 class RetryConfig(_Model):
@@ -157,6 +160,9 @@ class CellConfig(_Model):
     measure: MeasureConfig = Field(default_factory=MeasureConfig)
     retries: RetryConfig = Field(default_factory=RetryConfig)
     sim: SimConfig | None = None
+    auto_resume: bool = Field(
+        default=False, description="resume this cell's unfinished campaign by itself when the daemon starts "
+        "(after a restart or a reboot); default: it waits, paused, for `calsvc campaign resume`")
 
 
 class Config(_Model):

@@ -1,13 +1,17 @@
 """The calsvc daemon: cells from the config, the journal, the zenoh API, signals and sd_notify.
 
-``Daemon(config).start()`` opens the journal, brings every cell up (sim worlds and emulators,
-device connections), opens the zenoh session, declares the queryables and liveliness tokens and
-resumes any campaign a previous daemon left unfinished. ``stop()`` (SIGTERM) checkpoints: the
-current pose is finished and journalled, the robot stopped, devices closed, the journal closed.
+``Daemon(config).start()`` takes the state dir's exclusive lock (one daemon per state dir), opens
+the journal and checks it against what the state dir holds, brings every cell up (sim worlds and
+emulators, device connections), opens the zenoh session, declares the queryables and liveliness
+tokens and takes back any campaign a previous daemon left unfinished: paused, waiting for an
+operator's resume, unless the cell says ``auto_resume = true``. ``stop()`` (SIGTERM) checkpoints:
+the current pose is finished and journalled, the robot stopped, devices closed, the journal closed.
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import logging
 import os
 import signal
@@ -41,10 +45,10 @@ from calsvc.bus.messages import (
     ResultsRequest,
     Stats,
 )
-from calsvc.bus.rpc import RequestError, serve
+from calsvc.bus.rpc import RequestError, parse_reason, serve, serve_raw
 from calsvc.campaign.cell import CellError, CellRuntime
-from calsvc.campaign.engine import identify_campaign
-from calsvc.campaign.journal import Journal
+from calsvc.campaign.engine import CampaignError, identify_campaign
+from calsvc.campaign.journal import Journal, JournalError, JournalMismatch, JournalWriteError
 from calsvc.campaign.plans import PlanError
 from calsvc.config import Config
 from calsvc.plugins import Registry, registry
@@ -60,6 +64,68 @@ def notify(state: str) -> bool:
         return notifier.send(*state.split("\n"))
     finally:
         notifier.close()
+
+
+class StateDirInUse(Exception):
+    """Another daemon holds the state dir (bad input: a second daemon on one state dir)."""
+
+
+class StateDirLock:
+    """An exclusive flock on ``STATE_DIR/daemon.lock`` that holds the owner's pid; released with the
+    process (even on SIGKILL), so a crashed daemon never leaves a stale lock behind."""
+
+    def __init__(self, state_dir: Path) -> None:
+        self.path = state_dir / "daemon.lock"
+        self.fd = -1
+
+    def acquire(self) -> None:
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            if exc.errno != errno.EROFS:
+                raise
+            fd = os.open(self.path.parent, os.O_RDONLY)  # read-only: lock the directory itself
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            try:
+                pid = self.path.read_text().strip() or "?"
+            except OSError:
+                pid = "?"
+            raise StateDirInUse(f"state dir {self.path.parent} in use by pid {pid} (one daemon per state dir)") from None
+        self.fd = fd
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+        except OSError as exc:  # the directory fd on a read-only state dir
+            log.debug("state dir lock: %s", exc)
+
+    def release(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+def check_results(journal: Journal, state_dir: Path) -> None:
+    """Every campaign with a result directory must be in the journal (JournalMismatch otherwise)."""
+    results = state_dir / "results"
+    if not results.is_dir():
+        return
+    known = {c.id for c in journal.campaigns()}
+    for cell_dir in sorted(p for p in results.iterdir() if p.is_dir()):
+        for out in sorted(p for p in cell_dir.iterdir() if p.is_dir()):
+            if out.name not in known:
+                raise JournalMismatch(
+                    f"{journal.path}: holds {len(known)} campaign(s) but {out} has the results of campaign "
+                    f"{out.name}, which it does not know: the journal lost data (a deleted -wal file or a "
+                    "truncated journal); restore the state dir from a backup, or move it aside to start afresh")
+
+
+def credentials_configured(zconf: Any) -> bool:
+    """Whether the zenoh configuration asks peers for credentials (user/password or TLS client certs)."""
+    keys_ = " ".join(zconf.overrides)
+    return bool(zconf.config_file) or "usrpwd" in keys_ or "tls" in keys_
 
 
 class Daemon:
@@ -81,6 +147,7 @@ class Daemon:
         self.watchdog = Watchdog.from_environment(self.notifier)
         self._state_beat = time.monotonic()  # the state thread's last turn (the watchdog's health check)
         self._status_line = ""
+        self._lock = StateDirLock(self.state_dir)
 
     # --- lifecycle ------------------------------------------------------------------------------
     def start(self) -> Daemon:
@@ -88,7 +155,9 @@ class Daemon:
 
         self.notifier.status("opening the journal")
         self.state_dir.mkdir(parents=True, exist_ok=True)
+        self._lock.acquire()
         self.journal = Journal(self.state_dir / "journal.sqlite")
+        check_results(self.journal, self.state_dir)
         self.notifier.status("joining zenoh")
         self.session = zenoh.open(self.config.service.zenoh.to_zenoh())
         for name, cell_config in self.config.cells.items():
@@ -105,7 +174,14 @@ class Daemon:
         self._state_thread.start()
         self._status_line = self.status_line()
         self.notifier.ready(status=self._status_line)
-        log.info("calsvc daemon serving cells %s", ", ".join(self.cells))
+        zconf = self.config.service.zenoh
+        where = ", ".join(zconf.listen + zconf.connect) or "zenoh defaults"
+        if credentials_configured(zconf):
+            log.info("calsvc daemon serving cells %s on %s (%s)", ", ".join(self.cells), where, zconf.mode)
+        else:
+            log.warning("calsvc daemon serving cells %s on %s (%s, NO credentials: every local account can "
+                        "drive the robots; see docs/deployment.md, \"Local-only with credentials\")",
+                        ", ".join(self.cells), where, zconf.mode)
         return self
 
     def stop(self) -> None:
@@ -128,6 +204,7 @@ class Daemon:
             self.session.close()
         if self.journal is not None:
             self.journal.close()
+        self._lock.release()
 
     def serve_forever(self) -> None:
         """Run until SIGTERM/SIGINT, then stop gracefully."""
@@ -223,6 +300,12 @@ class Daemon:
                     raise RequestError(exc.code, str(exc)) from None
                 except PlanError as exc:
                     raise RequestError("invalid", str(exc)) from None
+                except CampaignError as exc:
+                    raise RequestError("conflict", str(exc)) from None
+                except JournalWriteError as exc:
+                    raise RequestError("unavailable", str(exc)) from None
+                except JournalError as exc:
+                    raise RequestError("failed", str(exc)) from None
             return handler
 
         slow = {keys.IDENTIFY, keys.CAMPAIGN_START, keys.COMPENSATE, keys.CAMPAIGN_RESULTS}
@@ -239,8 +322,10 @@ class Daemon:
             (keys.IDENTIFY, IdentifyRequest, lambda r: self._identify(cell, r)),
             (keys.MODEL, Empty, lambda _r: self._model(cell)),
             (keys.COMPENSATE, CompensateRequest, lambda r: self._compensate(cell, r)),
-            (keys.ESTOP, Empty, lambda _r: self._estop(cell)),
         ]
+        # The e-stop first, served in zenoh's thread whatever its payload (never queued, never refused).
+        self._declared.append(serve_raw(self.session, keys.key(name, keys.ESTOP), lambda payload: self._estop(
+            cell, parse_reason(payload, "emergency stop requested"))))
         for suffix, model, fn in routes:
             self._declared.append(serve(self.session, keys.key(name, suffix), model, wrap(fn),
                                         self._pool if suffix in slow else None))
@@ -255,6 +340,8 @@ class Daemon:
 
     def _control(self, cell: CellRuntime, request: CampaignRef, verb: str) -> CampaignInfo:
         runner = cell.runner_for(request.campaign)
+        if verb == "resume" and cell.devices is None:
+            raise CellError("unavailable", f"cell {cell.name} has no working devices: {cell.error}")
         if verb == "pause":
             runner.pause()
         elif verb == "resume":
@@ -264,25 +351,36 @@ class Daemon:
             runner.join(timeout=30.0)
         return cell.info(cell.campaign_row(runner.campaign))
 
-    def _estop(self, cell: CellRuntime) -> Ack:
+    def _estop(self, cell: CellRuntime, reason: str = "emergency stop requested") -> Ack:
         """A software stop (the safety-rated E-stop is the cell's hardware circuit, not this).
 
-        Always accepted: a cell without a connected robot still has its campaign halted."""
+        Always accepted: the campaign is told to stop first (it checks between device calls), then the
+        robot is stopped, then the campaign's status says why."""
         runner = cell.runner
         active = runner is not None and runner.alive
         if runner is not None and active:
-            runner.halt("emergency stop requested")
+            runner.interrupt()
+        stopped, problem = False, ""
+        if cell.devices is not None:
+            # The runner releases the device lock within one device call; stop from here as well.
+            if cell.devices.lock.acquire(timeout=2.0):
+                try:
+                    cell.devices.robot.stop()
+                    stopped = True
+                except Exception as exc:  # the campaign is halted anyway; say what happened
+                    problem = f"the stop command failed: {type(exc).__name__}: {exc}"
+                finally:
+                    cell.devices.lock.release()
+            else:
+                problem = "the robot link stayed busy for 2 s"
+        if runner is not None and active:
+            runner.halt(f"emergency stop: {reason}" if not reason.startswith("emergency stop") else reason)
+        halted = f"; campaign {runner.campaign} paused" if runner and active else ""
         if cell.devices is None:
-            return Ack(ok=False, message=f"cell {cell.name} has no connected robot; nothing to stop"
-                       + (f"; campaign {runner.campaign} halted" if runner and active else ""))
-        # The runner releases the device lock within one settle chunk; stop from here as well.
-        if not cell.devices.lock.acquire(timeout=2.0):
-            raise CellError("failed", "the robot link stayed busy for 2 s; the campaign was told to stop")
-        try:
-            cell.devices.robot.stop()
-        finally:
-            cell.devices.lock.release()
-        return Ack(message="robot stopped" + (f"; campaign {runner.campaign} paused" if runner and active else ""))
+            return Ack(ok=False, message=f"cell {cell.name} has no connected robot; nothing to stop" + halted)
+        if not stopped:
+            return Ack(ok=False, message=f"{problem}; the campaign was told to stop" + halted)
+        return Ack(message="robot stopped" + halted)
 
     def _results(self, cell: CellRuntime, request: ResultsRequest) -> CampaignResults:
         import json

@@ -213,7 +213,7 @@ def write_config(path: Path, state: Path, endpoint: str) -> Path:
              "[cells.motta]", f"robot = {{driver = \"abb-s3\", port = \"{cell['robot']['port']}\"}}",
              'instruments = [{driver = "romer", port = "${emulator:romer}"}]',
              'model = {robot = "irb2000"}', "markers = {tcp = [0.0, 0.0, 0.05]}",
-             "measure = {repeats = 2, settle_delay = 0.02}",
+             "measure = {repeats = 2, settle_delay = 0.02}", "auto_resume = true",
              '[cells.motta.sim]\npreset = "motta"\nseed = 4\n[cells.motta.sim.emulators]\n"abb-s3" = {}\nromer = {}\n']
     path.write_text("\n".join(lines))
     return path

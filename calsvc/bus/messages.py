@@ -48,22 +48,32 @@ class CampaignStart(_Msg):
 
     calibration: list[PlanSpec] = Field(default_factory=_motta)
     validation: list[PlanSpec] = Field(default_factory=_fresh_random)
-    seed: int = Field(default=0, description="campaign seed (simulated cells: noise per pose and repeat)")
+    seed: int = Field(default=0, ge=0, le=2**63 - 1,
+                      description="campaign seed (simulated cells: noise per pose and repeat)")
     identify: bool = Field(default=True, description="identify and validate once every pose is done")
     name: str = Field(default="", max_length=200)
 
 
 class CampaignRef(_Msg):
-    campaign: str | None = Field(default=None, description="campaign id; default: the cell's current/latest")
+    campaign: str | None = Field(default=None, max_length=100,
+                                 description="campaign id; default: the cell's current/latest")
 
 
 class CampaignAbort(CampaignRef):
-    reason: str = "aborted by request"
+    reason: str = Field(default="aborted by request", max_length=500)
+
+
+class EstopRequest(_Msg):
+    """The e-stop's payload: anything is accepted (an e-stop is never refused); a JSON object with a
+    string ``reason`` has it recorded (at most 200 characters)."""
+
+    reason: str = Field(default="emergency stop requested", max_length=200)
 
 
 class ResultsRequest(CampaignRef):
     observations: bool = Field(default=False, description="include the observation CSV texts")
-    instrument: str | None = Field(default=None, description="instrument whose observations to include")
+    instrument: str | None = Field(default=None, max_length=100,
+                                   description="instrument whose observations to include")
 
 
 class IdentifyRequest(CampaignRef):
@@ -76,8 +86,9 @@ class CompensateRequest(_Msg):
     positions: list[Vec3] = Field(min_length=1, max_length=10000)
     frame: Literal["base", "measurement"] = Field(
         default="base", description="positions are in the robot base frame or the instrument's frame")
-    marker: str | None = Field(default=None, description="marker to place (default: the first)")
-    seed: list[float] | None = Field(default=None, description="IK start joints (default: the current joints)")
+    marker: str | None = Field(default=None, max_length=100, description="marker to place (default: the first)")
+    seed: list[float] | None = Field(default=None, max_length=64,
+                                     description="IK start joints (default: the current joints)")
     mode: Literal["joints", "cartesian"] = Field(
         default="joints",
         description="joints: corrected joint targets (IK on the calibrated model); cartesian: also the filtered "
@@ -227,7 +238,8 @@ SCHEMAS: dict[str, type[BaseModel]] = {
     "ErrorReply": ErrorReply, "Ack": Ack, "Empty": Empty, "CampaignStart": CampaignStart,
     "CampaignRef": CampaignRef, "CampaignAbort": CampaignAbort, "ResultsRequest": ResultsRequest,
     "IdentifyRequest": IdentifyRequest, "CompensateRequest": CompensateRequest, "CampaignInfo": CampaignInfo,
-    "CampaignList": CampaignList, "CampaignResults": CampaignResults, "IdentifyReply": IdentifyReply,
+    "CampaignList": CampaignList, "EstopRequest": EstopRequest, "CampaignResults": CampaignResults,
+    "IdentifyReply": IdentifyReply,
     "ModelReply": ModelReply, "CompensateReply": CompensateReply, "CellState": CellState,
     "JointsMsg": JointsMsg, "MeasurementMsg": MeasurementMsg, "Progress": Progress, "Document": Document,
 }

@@ -44,8 +44,18 @@ def _validation_message(exc: ValidationError) -> str:
     return f"{loc}: {str(err['msg']).removeprefix('Value error, ')}{more}"
 
 
+MAX_PAYLOAD = 32 * 2**20
+"""Largest request body (a 100,000-pose joints plan is about 10 MB of JSON)."""
+
+
 def parse_request(payload: bytes, model: type[Req]) -> Req:
-    """The request model of a payload (empty: all defaults); RequestError on bad input."""
+    """The request model of a payload (empty: all defaults); RequestError on bad input.
+
+    Validation is strict (pydantic strict mode on the JSON): ``true`` is not a joint value, ``"10"``
+    is not a count, ``"0"`` is not a seed. Whatever the body (nested 1000 deep, huge numbers, NaN, a
+    NUL byte), the answer is an error naming the field, never an exception."""
+    if len(payload) > MAX_PAYLOAD:
+        raise RequestError("bad_request", f"the payload is {len(payload)} bytes (at most {MAX_PAYLOAD})")
     try:
         text = payload.decode("utf-8", errors="strict") if payload else ""
     except UnicodeDecodeError:
@@ -53,15 +63,29 @@ def parse_request(payload: bytes, model: type[Req]) -> Req:
     if not text.strip():
         text = "{}"
     try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise RequestError("bad_request", f"the payload is not JSON: {exc}") from None
-    if not isinstance(data, dict):
-        raise RequestError("bad_request", "the payload must be a JSON object")
-    try:
-        return model.model_validate(data)
+        return model.model_validate_json(text, strict=True)
     except ValidationError as exc:
+        first = exc.errors()[0]
+        if first["type"] == "json_invalid":
+            why = str(first["msg"]).removeprefix("Invalid JSON: ")
+            raise RequestError("bad_request", f"the payload is not JSON: {why}") from None
+        if first["type"] == "model_type" and not first["loc"]:
+            raise RequestError("bad_request", "the payload must be a JSON object") from None
         raise RequestError("invalid", _validation_message(exc)) from None
+
+
+def parse_reason(payload: bytes, default: str, limit: int = 200) -> str:
+    """An e-stop's reason, if its payload is a JSON object with a string ``reason``; ``default`` whatever
+    else it holds (an e-stop is never refused for its payload)."""
+    try:
+        data = json.loads(payload.decode("utf-8")) if payload and len(payload) <= 65536 else None
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return default
+    reason = data.get("reason") if isinstance(data, dict) else None
+    if isinstance(reason, str) and reason.strip():
+        clean = "".join(ch if ch.isprintable() else " " for ch in reason.strip())
+        return clean[:limit]
+    return default
 
 
 def serve(session: Any, key: str, model: type[Req], handler: Callable[[Req], BaseModel],
@@ -70,11 +94,7 @@ def serve(session: Any, key: str, model: type[Req], handler: Callable[[Req], Bas
 
     def answer(query: Any) -> None:
         try:
-            try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-            except Exception:
-                payload = b""
-            request = parse_request(payload, model)
+            request = parse_request(_payload(query), model)
             reply = handler(request)
             query.reply(key, reply.model_dump_json(), encoding="application/json")
         except RequestError as exc:
@@ -88,6 +108,32 @@ def serve(session: Any, key: str, model: type[Req], handler: Callable[[Req], Bas
     if pool is None:
         return session.declare_queryable(key, answer)
     return session.declare_queryable(key, lambda q: pool.submit(answer, q))
+
+
+def serve_raw(session: Any, key: str, handler: Callable[[bytes], BaseModel]) -> Any:
+    """Declare a queryable whose handler takes the payload bytes as they came (the e-stop: served
+    whatever it carries, in zenoh's own thread, before any queued request)."""
+
+    def answer(query: Any) -> None:
+        try:
+            reply = handler(_payload(query))
+            query.reply(key, reply.model_dump_json(), encoding="application/json")
+        except RequestError as exc:
+            query.reply_err(ErrorReply(code=exc.code, error=str(exc)).model_dump_json())
+        except Exception as exc:
+            log.exception("handler for %s failed", key)
+            query.reply_err(ErrorReply(code="failed", error=f"{type(exc).__name__}: {exc}").model_dump_json())
+        finally:
+            query.drop()
+
+    return session.declare_queryable(key, answer)
+
+
+def _payload(query: Any) -> bytes:
+    try:
+        return bytes(query.payload.to_bytes()) if query.payload is not None else b""
+    except Exception:
+        return b""
 
 
 def call_raw(session: Any, key: str, payload: bytes | str, timeout: float = 5.0) -> dict[str, Any]:

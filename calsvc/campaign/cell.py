@@ -15,7 +15,7 @@ import numpy as np
 
 from calsvc.bus.messages import CampaignInfo, CampaignStart, DeviceState, ErrorCode, Stats
 from calsvc.campaign.engine import Devices, Emit, Runner
-from calsvc.campaign.journal import CampaignRow, Journal
+from calsvc.campaign.journal import CampaignRow, Journal, JournalWriteError
 from calsvc.campaign.plans import FilePlan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model
@@ -23,6 +23,13 @@ from calsvc.core.chain import SerialChain
 from calsvc.plugins import Registry
 
 log = logging.getLogger("calsvc.cell")
+MAX_POSES = 20000
+"""Poses per campaign (calibration and validation together)."""
+MAX_IK_POSES = 2000
+"""Cartesian poses per campaign: each is an IK solve on the nominal model (a few ms on a loaded core)."""
+PLAN_SECONDS = 20.0
+"""Longest plan expansion; the CLI waits 60 s for a start's answer."""
+RESTART_REASON = "the daemon restarted: waiting for `calsvc campaign resume` (auto_resume is off)"
 
 
 class CellError(Exception):
@@ -117,6 +124,43 @@ class CellRuntime:
         self.error = ""
         return True
 
+    def reconnect(self) -> None:
+        """Close the devices and open them again (resume after a link fault); raises when they cannot be
+        opened. The same :class:`Devices` object is updated, so the campaign runner keeps using it."""
+        devices = self.devices
+        if devices is None:
+            if not self.connect():
+                raise CellError("unavailable", self.error)
+            return
+        with devices.lock:
+            for device in (devices.robot, *devices.instruments.values()):
+                try:
+                    device.close()
+                except Exception as exc:  # a dead link may fail to close: it is replaced anyway
+                    log.debug("cell %s: close before reconnecting: %s", self.name, exc)
+            opened: list[Any] = []
+            try:
+                robot = self.reg.build("robot", _resolve(self.config.robot, self._addresses))
+                instruments = {name: self.reg.build("instrument", _resolve(table, self._addresses))
+                               for (_k, _d, name), table in zip(self.device_names[1:], self.config.instruments,
+                                                                strict=True)}
+                for device in (robot, *instruments.values()):
+                    device.connect()
+                    opened.append(device)
+            except Exception as exc:
+                for device in opened:
+                    try:
+                        device.close()
+                    except Exception as close_exc:  # already failing: report the first error
+                        log.debug("close after a failed reconnect: %s", close_exc)
+                self.error = f"devices: {type(exc).__name__}: {exc}"
+                raise
+            devices.robot = robot
+            devices.instruments.clear()
+            devices.instruments.update(instruments)
+            self.error = ""
+            log.info("cell %s: devices reopened", self.name)
+
     def close(self) -> None:
         self.stopping = True
         runner = self.runner
@@ -178,19 +222,37 @@ class CellRuntime:
                                        message=self.error))
                 continue
             state, message = self._device_state.get(name, ("connected", ""))
+            runner = self.runner
+            fault = runner.device_faults.get(name) if runner is not None and runner.alive else None
+            if fault:  # the last call on its link failed: whatever the driver's cached status says
+                state, message = "fault", fault
             out.append(DeviceState(name=name, kind=kind, driver=driver, state=state,  # type: ignore[arg-type]
                                    message=message))
         return out
 
     # --- campaigns ------------------------------------------------------------------------------
     def plan(self, request: CampaignStart) -> list[PlannedPose]:
-        poses: list[PlannedPose] = []
+        """The poses of a start request, within bounds: at most :data:`MAX_POSES` in all, at most
+        :data:`MAX_IK_POSES` solved by IK, and expanded within :data:`PLAN_SECONDS` (a start is answered
+        well inside the client's wait, or refused: never run after the client gave up)."""
         specs: list[tuple[PlanSpec, str]] = [(s, "calibration") for s in request.calibration]
         specs += [(s, "validation") for s in request.validation]
+        ik = sum(_ik_poses(spec) for spec, _ in specs)
+        if ik > MAX_IK_POSES:
+            raise PlanError(f"the plans ask for {ik} Cartesian poses (IK on the nominal model); at most "
+                            f"{MAX_IK_POSES} per campaign: split the campaign or send joint targets")
+        deadline = time.monotonic() + PLAN_SECONDS
+        poses: list[PlannedPose] = []
         for spec, pose_set in specs:
             if isinstance(spec, FilePlan):
                 spec = spec.model_copy(update={"path": str(self.plan_file(spec.path))})
-            poses.extend(expand(spec, self.safety, pose_set))  # type: ignore[arg-type]
+            for pose in expand(spec, self.safety, pose_set):  # type: ignore[arg-type]
+                poses.append(pose)
+                if len(poses) > MAX_POSES:
+                    raise PlanError(f"the plans produce more than {MAX_POSES} poses: split the campaign")
+                if time.monotonic() > deadline:
+                    raise PlanError(f"expanding the plans took over {PLAN_SECONDS:g} s ({len(poses)} poses so "
+                                    "far): nothing was started; send fewer poses or joint targets")
         return poses
 
     def plan_file(self, name: str) -> Path:
@@ -224,22 +286,36 @@ class CellRuntime:
             return cid
 
     def resume_crashed(self) -> None:
-        """Pick up a campaign a previous daemon left running (crash, kill -9, SIGTERM)."""
+        """Pick up a campaign a previous daemon left unfinished (crash, kill -9, SIGTERM, reboot).
+
+        It waits, paused, for an operator's ``campaign resume`` unless the cell says ``auto_resume``:
+        a robot never starts moving unattended because a daemon came back."""
         with self.lock:  # a start request may already have been served: never two runners for one cell
             if self.devices is None or (self.runner is not None and self.runner.alive):
                 return
             for row in self.journal.active(self.name):
-                log.info("cell %s: resuming campaign %s (%s)", self.name, row.id, row.status)
                 if row.status == "identifying":
-                    self.journal.set_status(row.id, "running")
-                self._spawn(row.id)
+                    self._write_status(row.id, "running")
+                hold = not self.config.auto_resume and row.status != "paused"
+                log.info("cell %s: campaign %s (%s) %s", self.name, row.id, row.status,
+                         "waits for `calsvc campaign resume`" if hold else
+                         ("resumed (auto_resume)" if row.status != "paused" else "stays paused"))
+                self._spawn(row.id, hold=RESTART_REASON if hold else None)
                 return
 
-    def _spawn(self, cid: str) -> None:
+    def _write_status(self, cid: str, status: str) -> None:
+        try:
+            self.journal.set_status(cid, status)
+        except JournalWriteError as exc:
+            log.error("cell %s: %s", self.name, exc)
+
+    def _spawn(self, cid: str, hold: str | None = None) -> None:
         assert self.devices is not None
         self.runner = Runner(self.name, self.config, self.safety, self.devices, self.journal, cid, self.emit,
                              self.results_dir, self.source.urdf, self.world, on_finish=self._finished,
-                             model_origin=self.source.origin)
+                             model_origin=self.source.origin, reconnect=self.reconnect)
+        if hold is not None:
+            self.runner.pause(hold)
         self.runner.start()
 
     def _finished(self, runner: Runner) -> None:
@@ -300,6 +376,19 @@ class CellRuntime:
         markers = {m: pose(v) for m, v in report["markers"].items()}
         self.calibration = Calibration(row.id, out, chain, pose(report["base_in_measurement"]),
                                        {m: t[:3, 3] for m, t in markers.items()}, report)
+
+
+def _ik_poses(spec: Any) -> int:
+    """How many poses of a plan spec are solved by IK (the slow part of expanding a plan)."""
+    from calsvc.campaign.plans import GridPlan, MottaPlan, RandomPlan
+
+    if isinstance(spec, MottaPlan):
+        return 3 * 27 + 2 * 9
+    if isinstance(spec, GridPlan):
+        return int(np.prod(spec.counts))
+    if isinstance(spec, RandomPlan) and spec.space == "cartesian":
+        return spec.count
+    return 0
 
 
 def _resolve(table: dict[str, Any], addresses: dict[str, str]) -> dict[str, Any]:

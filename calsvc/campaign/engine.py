@@ -14,6 +14,8 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,13 +24,21 @@ import numpy as np
 from pydantic import BaseModel
 
 from calsvc.bus.messages import Document, JointsMsg, MeasurementMsg, Progress, Stats
-from calsvc.campaign.journal import Journal, ObservationRow, PoseRow
+from calsvc.campaign.journal import Journal, JournalCorrupt, JournalWriteError, ObservationRow, PoseRow
 from calsvc.campaign.safety import Safety
 from calsvc.config import CellConfig
 from calsvc.core.frames import register
 from calsvc.core.identify import InsufficientData, calibrate
 from calsvc.core.stats import error_stats, position_errors
-from calsvc.errors import DeviceError, DeviceTimeout, LimitViolation, NotSupported
+from calsvc.errors import (
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    LimitViolation,
+    NotConnected,
+    NotSupported,
+    ProtocolError,
+)
 from calsvc.plugins import Instrument, JointSensor, RobotDriver, merge_joints
 
 log = logging.getLogger("calsvc.campaign")
@@ -75,37 +85,94 @@ def stats_model(values: Any) -> Stats:
     return Stats(mean=st.mean, rms=st.rms, max=st.max, std=st.std, count=st.count)
 
 
+class CampaignError(Exception):
+    """A control request that cannot be served in the campaign's state (the reason is the message)."""
+
+
+class DeviceHung(DeviceError):
+    """A device call gave no answer within its deadline: the link is treated as dead until reopened."""
+
+    retryable = False
+
+
+class DeviceCaller:
+    """Runs device calls on a worker thread so that each one has a deadline.
+
+    A call past its deadline raises :class:`DeviceHung`; the stuck worker is abandoned (a daemon
+    thread) and the next call gets a fresh one, so a silent controller can never hang the campaign."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._pool: ThreadPoolExecutor | None = None
+
+    def call(self, deadline: float, fn: Callable[..., Any], *args: Any) -> Any:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"device {self.name}")
+        future = self._pool.submit(fn, *args)
+        try:
+            return future.result(timeout=deadline)
+        except FutureTimeout:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+            verb = getattr(fn, "__name__", "call")
+            raise DeviceHung(f"{verb} gave no answer within {deadline:g} s (device call deadline)") from None
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
+
+
 class Runner:
-    """Runs one campaign in its own thread; pause/resume/abort/shutdown are thread-safe."""
+    """Runs one campaign in its own thread.
+
+    Every state change (running, paused, the reason, the journal row and the published progress)
+    happens under one lock, ``_cond``, so concurrent pause/resume/halt/fault leave the flag that
+    gates the robot and the status everyone sees in agreement; a move is only started under that
+    lock, after checking the flag."""
 
     def __init__(self, cell: str, config: CellConfig, safety: Safety, devices: Devices, journal: Journal,
                  campaign: str, emit: Emit, results_dir: Path, source_urdf: str, world: Any = None,
-                 on_finish: Callable[[Runner], None] | None = None, model_origin: str = "") -> None:
+                 on_finish: Callable[[Runner], None] | None = None, model_origin: str = "",
+                 reconnect: Callable[[], None] | None = None) -> None:
         self.cell, self.config, self.safety, self.devices = cell, config, safety, devices
         self.journal, self.campaign, self.emit = journal, campaign, emit
         self.results_dir, self.source_urdf, self.world = results_dir, source_urdf, world
         self.on_finish = on_finish
         self.model_origin = model_origin
+        self.reconnect = reconnect
         row = journal.campaign(campaign)
         assert row is not None
         self.seed = row.seed
         self.identify_after = bool(row.request.get("identify", True))
         self.status = row.status
         self.reason = row.reason
-        self._cond = threading.Condition()
+        self._cond = threading.Condition(threading.RLock())
         self._paused = row.status == "paused"
         self._abort: str | None = None
         self._shutdown = False
         self._halt = threading.Event()
+        self._link_fault = False  # a device call failed: resume reopens the links first
+        self._unrecorded = ""  # the journal could not be written: why (resume needs it writable)
+        self._caller = DeviceCaller(cell)
+        self._starting = False  # a move command is being sent (pause waits for it)
         self._thread = threading.Thread(target=self._main, name=f"campaign {campaign}", daemon=True)
-        self.joint_sensors = {n: i for n, i in devices.instruments.items() if isinstance(i, JointSensor)}
-        self.marker_instruments = {n: i for n, i in devices.instruments.items() if n not in self.joint_sensors}
+        self.device_faults: dict[str, str] = {}  # device -> its last call's failure (cleared by a success)
         self.primary = next(iter(self.marker_instruments or devices.instruments))
         self._live_nominal: list[np.ndarray] = []
         self._live_p: list[np.ndarray] = []
         self._q_controller = np.zeros(0)
         self.pose_times: list[tuple[float, float]] = []
-        self._load_live()
+        self.moves = 0  # move commands sent (the fault benchmarks count them)
+
+    @property
+    def joint_sensors(self) -> dict[str, JointSensor]:
+        return {n: i for n, i in self.devices.instruments.items() if isinstance(i, JointSensor)}
+
+    @property
+    def marker_instruments(self) -> dict[str, Instrument]:
+        sensors = self.joint_sensors
+        return {n: i for n, i in self.devices.instruments.items() if n not in sensors}
 
     # --- control --------------------------------------------------------------------------------
     def start(self) -> None:
@@ -118,31 +185,68 @@ class Runner:
     def alive(self) -> bool:
         return self._thread.is_alive()
 
-    def pause(self, reason: str = "paused by request") -> None:
+    @property
+    def paused(self) -> bool:
         with self._cond:
-            if self._paused or self.status not in ("running",):
+            return self._paused
+
+    def pause(self, reason: str = "paused by request") -> None:
+        """Pause; on return no further move is started (one being sent is waited for)."""
+        with self._cond:
+            if self._paused or self.status != "running":
                 return
             self._paused = True
-        self._set_status("paused", reason)
+            self._set_status("paused", reason)
+            while self._starting:
+                self._cond.wait(0.1)
 
     def resume(self) -> None:
+        """Resume a paused campaign: the journal must be writable and dead links are reopened first."""
         with self._cond:
+            if not self._paused and self.status != "paused":
+                return
+            if self._abort is not None or self._shutdown:
+                raise CampaignError(f"campaign {self.campaign} is ending")
+            problem = self.journal.writable()
+            if problem:
+                raise CampaignError(f"cannot resume: {problem}; nothing could be recorded")
+            reopen = self._link_fault and self.reconnect is not None
+        if reopen:
+            assert self.reconnect is not None
+            try:
+                self.reconnect()  # outside the lock: it takes the device lock
+            except Exception as exc:  # the link is still down: stay paused, say why
+                raise CampaignError(f"cannot resume: reopening the devices failed: "
+                                    f"{type(exc).__name__}: {exc}") from None
+        with self._cond:
+            if not self._paused:
+                return  # another client resumed meanwhile
+            self._link_fault = False
+            self._unrecorded = ""
             self._paused = False
-            self._cond.notify_all()
-        if self.status == "paused":
             self._set_status("running", "")
+            self._cond.notify_all()
 
     def abort(self, reason: str = "aborted by request") -> None:
         """End the campaign; a move under way is stopped at once and its pose left unmeasured."""
+        self._halt.set()
         with self._cond:
             self._abort = reason
             self._cond.notify_all()
+
+    def interrupt(self) -> None:
+        """Stop the move under way at the next device call (the e-stop's first step, lock-free)."""
         self._halt.set()
 
     def halt(self, reason: str) -> None:
         """Emergency stop: stop the move under way and pause; resume re-runs the interrupted pose."""
-        self.pause(reason)
-        self._halt.set()
+        self._halt.set()  # first: the runner checks it between device calls
+        with self._cond:
+            if self.status == "identifying":
+                return
+            self._paused = True
+            if self.status != "paused" or self.reason != reason:
+                self._set_status("paused", reason)
 
     def shutdown(self) -> None:
         """Checkpoint: finish the current pose and stop; the journal keeps the campaign resumable."""
@@ -150,10 +254,18 @@ class Runner:
             self._shutdown = True
             self._cond.notify_all()
 
+    def _fault(self, reason: str, link: bool = False) -> None:
+        """Pause on a fault (device, journal) with the reason, atomically."""
+        with self._cond:
+            self._link_fault = self._link_fault or link
+            self._paused = True
+            if self._abort is None:
+                self._set_status("paused", reason)
+
     def _stop_robot(self) -> None:
         try:
             with self.devices.lock:
-                self.devices.robot.stop()
+                self._caller.call(self.config.measure.device_timeout, self.devices.robot.stop)
         except Exception as exc:  # stopping is best effort on a robot that may be gone
             log.warning("stopping the robot failed: %s", exc)
 
@@ -171,14 +283,26 @@ class Runner:
     def _main(self) -> None:
         try:
             self._run()
+        except JournalCorrupt as exc:
+            self._finish_safely("failed", f"journal: {exc}")
         except Exception as exc:
             log.exception("campaign %s failed", self.campaign)
-            self._finish("failed", f"{type(exc).__name__}: {exc}")
+            self._finish_safely("failed", f"{type(exc).__name__}: {exc}")
         finally:
+            self._caller.close()
             if self.on_finish is not None:
                 self.on_finish(self)
 
+    def _finish_safely(self, status: str, reason: str) -> None:
+        try:
+            self._finish(status, reason)
+        except JournalWriteError as exc:  # shown in memory at least; the journal keeps its last state
+            with self._cond:
+                self.status, self.reason = status, f"{reason}; {exc}"
+
     def _run(self) -> None:
+        self.journal.verify(self.campaign)  # a damaged row is found before anything moves
+        self._load_live()
         running = True
         while running and self._gate():
             pending = self.journal.poses(self.campaign, "pending")
@@ -190,18 +314,24 @@ class Runner:
                     break
                 if not self._pose(pose):
                     break  # paused on a fault: the pose is still pending; fetch again after resume
-        if self._abort is not None:
-            self._finish("aborted", self._abort)
-            return
-        if self._shutdown:
-            return
-        if self.identify_after:
-            self._identify()
-        else:
-            self._finish("done", "")
+        while True:  # the end: a journal that cannot be written pauses here too, until resumed
+            try:
+                if self._abort is not None:
+                    self._finish("aborted", self._abort)
+                elif self._shutdown:
+                    return
+                elif self.identify_after:
+                    self._identify()
+                else:
+                    self._finish("done", "")
+                return
+            except JournalWriteError as exc:
+                self._fault(f"journal: {exc}; resume once the state dir is writable")
+                if not self._gate() and self._abort is None:
+                    return
 
     def _pose(self, pose: PoseRow) -> bool:
-        """Run one pose; False when the campaign paused on a device fault (the pose stays pending)."""
+        """Run one pose; False when the campaign paused (fault, stop, journal) and the pose stays pending."""
         t0 = time.perf_counter()
         timing = Timing()
         attempts = 0
@@ -212,6 +342,10 @@ class Runner:
                 q = self.safety.check(np.array(pose.q))
             except LimitViolation as exc:
                 raise Skip(str(exc)) from None
+            problem = self.journal.writable()
+            if problem:  # nothing is moved that could not be recorded
+                self._fault(f"journal: {problem}; resume once the state dir is writable")
+                return False
             retries = self.config.retries.device
             while True:
                 attempts += 1
@@ -220,6 +354,8 @@ class Runner:
                     break
                 except Skip:
                     raise
+                except (DeviceHung, NotConnected) as exc:  # the link is dead: no point retrying it
+                    raise Fault(f"pose {pose.idx}: {type(exc).__name__}: {exc}") from None
                 except DeviceError as exc:
                     if not exc.retryable:
                         raise Skip(f"{type(exc).__name__}: {exc}") from None
@@ -227,11 +363,16 @@ class Runner:
                         raise Fault(f"pose {pose.idx}: {type(exc).__name__}: {exc} "
                                     f"(after {attempts} attempts)") from None
                     log.warning("pose %d attempt %d: %s", pose.idx, attempts, exc)
-                    time.sleep(self.config.retries.delay)
+                    if self._halt.wait(self.config.retries.delay):
+                        raise Interrupted() from None
         except Skip as exc:
             event = {"pose": pose.idx, "set": pose.set, "region": pose.region, "status": "skipped",
                      "reason": str(exc), "q_target": list(pose.q)}
-            self.journal.skip_pose(self.campaign, pose.idx, str(exc), event, attempts)
+            try:
+                self.journal.skip_pose(self.campaign, pose.idx, str(exc), event, attempts)
+            except JournalWriteError as err:
+                self._fault(f"journal: {err}; resume once the state dir is writable")
+                return False
             self.emit("documents", Document(campaign=self.campaign, kind="event", body=event))
             self._progress(pose)
             return True
@@ -240,15 +381,17 @@ class Runner:
             return False
         except Fault as exc:
             self._stop_robot()
-            with self._cond:
-                self._paused = True
-            self._set_status("paused", str(exc))
+            self._fault(str(exc), link=True)
             return False
         event = {"pose": pose.idx, "set": pose.set, "region": pose.region, "status": "measured",
                  "q_target": list(pose.q), "q": [float(v) for v in q_read], "attempts": attempts,
                  "q_controller": [float(v) for v in self._q_controller],
                  "data": {f"{r.instrument}/{r.marker}": list(r.position) for r in rows}}
-        self.journal.record_pose(self.campaign, pose.idx, rows, event, attempts)
+        try:
+            self.journal.record_pose(self.campaign, pose.idx, rows, event, attempts)
+        except JournalWriteError as exc:  # nothing of the pose was written: it stays pending, re-measured
+            self._fault(f"journal: {exc}; pose {pose.idx} stays pending; resume once the state dir is writable")
+            return False
         self.emit("joints", JointsMsg(cell=self.cell, q=[float(v) for v in q_read], time=time.time()))
         for r in rows:
             self.emit("measurements", MeasurementMsg(
@@ -263,6 +406,24 @@ class Runner:
         self._progress(pose, *self.pose_times[-1])
         return True
 
+    def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """One device call, with the cell's deadline (DeviceHung past it); a link failure is remembered
+        against the device, so that its status shows it until a call succeeds again."""
+        owner = getattr(fn, "__self__", None)
+        name = "robot" if owner is self.devices.robot else next(
+            (n for n, i in self.devices.instruments.items() if i is owner), "device")
+        try:
+            result = self._caller.call(self.config.measure.device_timeout, fn, *args)
+        except (DeviceHung, NotConnected, DeviceFault, ProtocolError) as exc:
+            self.device_faults[name] = f"{type(exc).__name__}: {exc}"
+            raise
+        except DeviceTimeout as exc:
+            if getattr(fn, "__name__", "") != "wait_settled":  # a settle chunk timing out is "still moving"
+                self.device_faults[name] = f"{type(exc).__name__}: {exc}"
+            raise
+        self.device_faults.pop(name, None)
+        return result
+
     def _reseed(self, pose: int, stage: int) -> None:
         """Simulated cells: the world's noise depends on (campaign seed, pose, stage) only."""
         if self.world is not None and self.config.sim is not None and self.config.sim.deterministic_noise:
@@ -273,19 +434,27 @@ class Runner:
                                                                                         list[ObservationRow]]:
         robot = self.devices.robot
         cfg = self.config.measure
-        if self._halt.is_set():
-            raise Interrupted()
         with self.devices.lock:
-            self._reseed(pose.idx, 0)
-            timing.call(robot.move_joints, q)
+            with self._cond:  # the move starts only if no pause, stop or abort came first
+                if self._paused or self._abort is not None or self._shutdown or self._halt.is_set():
+                    raise Interrupted()
+                self._starting = True
+            try:
+                self._reseed(pose.idx, 0)
+                self.moves += 1
+                timing.call(self._call, robot.move_joints, q)
+            finally:
+                with self._cond:
+                    self._starting = False
+                    self._cond.notify_all()
         self._settle(timing)
         if cfg.settle_delay and self._halt.wait(cfg.settle_delay):
             raise Interrupted()
         with self.devices.lock:
-            q_controller = np.asarray(timing.call(robot.read_joints), dtype=float)
+            q_controller = np.asarray(timing.call(self._call, robot.read_joints), dtype=float)
             q_read = q_controller
             for sensor in self.joint_sensors.values():
-                q_read = merge_joints(q_read, sensor.joint_indices, timing.call(sensor.read_joints))
+                q_read = merge_joints(q_read, sensor.joint_indices, timing.call(self._call, sensor.read_joints))
             self._q_controller = q_controller
             markers = list(self.config.markers)
             reason = ""
@@ -304,7 +473,11 @@ class Runner:
         raise Skip(f"measurement rejected after {cfg.remeasure + 1} rounds: {reason}")
 
     def _settle(self, timing: Timing) -> None:
-        """Wait until the robot is still, in short chunks so that abort/stop are served at once."""
+        """Wait until the robot is still, in short chunks so that abort/stop are served at once.
+
+        A chunk that times out is only "still moving" when the controller says so: a status query that
+        fails too is the link's timeout, raised at once (never waited out as a long settle)."""
+        robot = self.devices.robot
         deadline = time.monotonic() + self.config.measure.settle_timeout
         while True:
             if self._halt.is_set():
@@ -312,17 +485,21 @@ class Runner:
             chunk = max(0.0, min(SETTLE_CHUNK, deadline - time.monotonic()))
             try:
                 with self.devices.lock:
-                    timing.call(self.devices.robot.wait_settled, chunk)
+                    timing.call(self._call, robot.wait_settled, chunk)
                 return
             except DeviceTimeout:
                 if time.monotonic() >= deadline:
                     raise DeviceTimeout(f"robot still moving after {self.config.measure.settle_timeout:g} s") from None
+                with self.devices.lock:
+                    state = timing.call(self._call, robot.status).state  # a dead link raises here
+                if state not in ("moving",):
+                    raise DeviceFault(f"robot did not settle and reports {state!r}") from None
 
     def _measure(self, inst: Instrument, markers: list[str], timing: Timing) -> list[Any]:
         try:
-            result: list[Any] = timing.call(inst.measure, markers)
+            result: list[Any] = timing.call(self._call, inst.measure, markers)
         except NotSupported:
-            result = timing.call(inst.measure, None)
+            result = timing.call(self._call, inst.measure, None)
         return result
 
     def _average(self, samples: dict[tuple[str, str], list[Any]], q: np.ndarray,
@@ -395,11 +572,24 @@ class Runner:
 
     def _set_status(self, status: str, reason: str, doc: tuple[str, dict[str, Any]] | None = None,
                     result_dir: str | None = None, summary: dict[str, Any] | None = None) -> None:
-        self.status, self.reason = status, reason
-        self.journal.set_status(self.campaign, status, reason, doc, result_dir, summary)
-        if doc is not None:
-            self.emit("documents", Document(campaign=self.campaign, kind=doc[0], body=doc[1]))  # type: ignore[arg-type]
-        self._progress(None, after=_after(summary))
+        """The status in memory, in the journal and on the bus, under the state lock.
+
+        A journal that cannot be written (disk full, read-only) still gets the status in memory and on
+        the bus, the reason saying it is not recorded; only a status that needs nothing written
+        (paused) is kept that way, the others raise."""
+        with self._cond:
+            self.status, self.reason = status, reason
+            try:
+                self.journal.set_status(self.campaign, status, reason, doc, result_dir, summary)
+            except JournalWriteError as exc:
+                if status != "paused":
+                    raise
+                self._unrecorded = str(exc)
+                self.reason = f"{reason} (not recorded: {exc})"
+                log.error("campaign %s: %s", self.campaign, self.reason)
+            if doc is not None:
+                self.emit("documents", Document(campaign=self.campaign, kind=doc[0], body=doc[1]))  # type: ignore[arg-type]
+            self._progress(None, after=_after(summary))
 
     def _finish(self, status: str, reason: str, result_dir: str | None = None,
                 summary: dict[str, Any] | None = None) -> None:

@@ -6,11 +6,22 @@ per pose, ``stop``). A pose's observations, its status and its event document ar
 transaction, so after a crash (even kill -9) a pose is either fully recorded or still pending:
 resuming at the first pending pose loses nothing and duplicates nothing (primary keys forbid
 duplicates as well).
+
+Integrity: every observation row carries a checksum of its values (verified whenever observations
+are read: export, identification, resume), and every write transaction bumps a generation counter
+that is mirrored, after the commit, in ``<journal>.meta`` beside it. A journal whose generation is
+behind its sidecar lost committed transactions (a deleted ``-wal``, a truncated file): it is refused
+at open (:class:`JournalMismatch`) instead of silently starting empty. A write that fails because the
+disk is full or the state dir read-only raises :class:`JournalWriteError` and leaves nothing half
+written.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import os
 import sqlite3
 import threading
 import time
@@ -24,6 +35,8 @@ import numpy as np
 
 from calsvc.campaign.plans import PlannedPose
 from calsvc.core.observations import Observations
+
+log = logging.getLogger("calsvc.journal")
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS campaigns (
@@ -40,7 +53,7 @@ CREATE TABLE IF NOT EXISTS observations (
     campaign TEXT NOT NULL, pose INTEGER NOT NULL, instrument TEXT NOT NULL, marker TEXT NOT NULL,
     q TEXT NOT NULL, x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
     qx REAL, qy REAL, qz REAL, qw REAL, sigma REAL NOT NULL, spread REAL NOT NULL,
-    repeats INTEGER NOT NULL, time REAL NOT NULL,
+    repeats INTEGER NOT NULL, time REAL NOT NULL, crc TEXT,
     PRIMARY KEY (campaign, pose, instrument, marker),
     FOREIGN KEY (campaign, pose) REFERENCES poses(campaign, idx)
 );
@@ -48,7 +61,33 @@ CREATE TABLE IF NOT EXISTS documents (
     campaign TEXT NOT NULL, seq INTEGER NOT NULL, kind TEXT NOT NULL, body TEXT NOT NULL, time REAL NOT NULL,
     PRIMARY KEY (campaign, seq)
 );
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value INTEGER NOT NULL);
 """
+OBS_COLUMNS = ("campaign, pose, instrument, marker, q, x, y, z, qx, qy, qz, qw, sigma, spread, repeats, time, crc")
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+class JournalError(Exception):
+    """The journal cannot be used as it is: one line naming the file and what is wrong."""
+
+
+class JournalMismatch(JournalError):
+    """The journal holds less than the state dir says it recorded (lost -wal, truncated file)."""
+
+
+class JournalCorrupt(JournalError):
+    """A stored observation fails its checksum."""
+
+
+class JournalWriteError(JournalError):
+    """A write failed (disk full, read-only file system, I/O error); nothing of it was recorded."""
+
+
+def row_checksum(cid: str, pose: int, instrument: str, marker: str, q: str, values: Sequence[Any]) -> str:
+    """SHA-256 (first 16 hex digits) of an observation row's stored values, floats bit-exact."""
+    text = json.dumps([cid, int(pose), instrument, marker, q, *[None if v is None else float(v).hex() for v in values]])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
 
 ACTIVE = ("running", "paused", "identifying")
 
@@ -91,30 +130,110 @@ class PoseRow:
 
 
 class Journal:
-    def __init__(self, path: Path | str) -> None:
+    """The campaign journal at ``path``; ``readonly`` opens an existing file without ever writing it."""
+
+    def __init__(self, path: Path | str, readonly: bool = False) -> None:
         self.path = Path(path)
+        self.meta_path = self.path.with_name(self.path.name + ".meta")
+        self.readonly = readonly
+        self._lock = threading.RLock()
+        if readonly:
+            self._db = _open_readonly(self.path)
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
-        self._lock = threading.RLock()
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")
-        self._db.execute("PRAGMA foreign_keys=ON")
-        self._db.executescript(SCHEMA)
+        try:
+            self._check_generation()  # before anything is written
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.execute("PRAGMA foreign_keys=ON")
+            self._db.executescript(SCHEMA)
+            cols = [r[1] for r in self._db.execute("PRAGMA table_info(observations)")]
+            if "crc" not in cols:  # a journal written before checksums: its old rows stay unverified
+                self._db.execute("ALTER TABLE observations ADD COLUMN crc TEXT")
+        except (sqlite3.DatabaseError, JournalError) as exc:
+            self._db.close()
+            if isinstance(exc, JournalError):
+                raise
+            raise JournalError(f"{self.path}: cannot open the journal: {exc}") from None
+        self._write_meta()
 
     def close(self) -> None:
         with self._lock:
             self._db.close()
 
+    # --- generation and its sidecar -------------------------------------------------------------
+    def generation(self) -> int:
+        with self._lock:
+            try:
+                row = self._db.execute("SELECT value FROM meta WHERE key='generation'").fetchone()
+            except sqlite3.OperationalError:  # no meta table: an empty or pre-generation journal
+                return 0
+        return int(row[0]) if row else 0
+
+    def recorded(self) -> dict[str, int]:
+        """What the sidecar says this journal held after its last write ({} without a sidecar)."""
+        try:
+            data = json.loads(self.meta_path.read_text())
+            return {"generation": int(data["generation"]), "campaigns": int(data["campaigns"])}
+        except (OSError, ValueError, KeyError, TypeError):
+            return {}
+
+    def _check_generation(self) -> None:
+        seen = self.recorded()
+        if not seen:
+            return
+        have = self.generation()
+        try:
+            campaigns = int(self._db.execute("SELECT COUNT(*) FROM campaigns").fetchone()[0])
+        except sqlite3.OperationalError:
+            campaigns = 0
+        if have < seen["generation"] or campaigns < seen["campaigns"]:
+            raise JournalMismatch(
+                f"{self.path}: the journal holds {campaigns} campaign(s) at generation {have}, but "
+                f"{self.meta_path.name} recorded {seen['campaigns']} at generation {seen['generation']}: "
+                "committed data is missing (a deleted -wal file or a truncated journal); restore the state "
+                "dir from a backup, or move it aside to start afresh")
+
+    def _write_meta(self) -> None:
+        """Mirror the generation beside the journal (after the commit: the sidecar is never ahead)."""
+        if self.readonly:
+            return
+        with self._lock:
+            body = {"generation": self.generation(),
+                    "campaigns": int(self._db.execute("SELECT COUNT(*) FROM campaigns").fetchone()[0])}
+        tmp = self.meta_path.with_name(self.meta_path.name + ".tmp")
+        try:
+            tmp.write_text(json.dumps(body))
+            os.replace(tmp, self.meta_path)
+        except OSError as exc:  # the journal itself is written; a stale sidecar only weakens the check
+            log.warning("%s: cannot update %s: %s", self.path, self.meta_path.name, exc)
+
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
+        if self.readonly:
+            raise JournalWriteError(f"{self.path}: opened read-only")
         with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.execute("BEGIN IMMEDIATE")
+            except sqlite3.OperationalError as exc:
+                raise JournalWriteError(f"journal {self.path}: cannot write: {exc}") from None
             try:
                 yield self._db
-            except BaseException:
-                self._db.execute("ROLLBACK")
+                self._db.execute("INSERT INTO meta VALUES ('generation', 1) "
+                                 "ON CONFLICT(key) DO UPDATE SET value = value + 1")
+                self._db.execute("COMMIT")
+            except BaseException as exc:
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                if isinstance(exc, sqlite3.OperationalError):
+                    raise JournalWriteError(f"journal {self.path}: cannot write: {exc}") from None
                 raise
-            self._db.execute("COMMIT")
+        self._write_meta()
+
+    def writable(self) -> str:
+        """'' when a pose can be recorded now; otherwise why not (read-only, disk full)."""
+        return storage_problem(self.path.parent)
 
     # --- campaigns ------------------------------------------------------------------------------
     def create(self, cid: str, cell: str, seed: int, request: dict[str, Any], poses: Sequence[PlannedPose],
@@ -177,11 +296,14 @@ class Journal:
         """The pose's observations, its 'measured' status and its event: one transaction."""
         now = time.time()
         with self._tx() as db:
-            db.executemany(
-                "INSERT INTO observations VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                [(cid, idx, o.instrument, o.marker, json.dumps(list(o.q)), *o.position,
-                  *(o.quaternion if o.quaternion is not None else (None,) * 4), o.sigma, o.spread, o.repeats, now)
-                 for o in observations])
+            rows = []
+            for o in observations:
+                q = json.dumps(list(o.q))
+                values = (*o.position, *(o.quaternion if o.quaternion is not None else (None,) * 4),
+                          o.sigma, o.spread, o.repeats)
+                rows.append((cid, idx, o.instrument, o.marker, q, *values, now,
+                             row_checksum(cid, idx, o.instrument, o.marker, q, values)))
+            db.executemany(f"INSERT INTO observations ({OBS_COLUMNS}) VALUES ({','.join('?' * 17)})", rows)
             cur = db.execute("UPDATE poses SET status='measured', reason='', attempts=?, updated=? "
                              "WHERE campaign=? AND idx=? AND status='pending'", (attempts, now, cid, idx))
             if cur.rowcount != 1:
@@ -196,8 +318,8 @@ class Journal:
 
     # --- observations ---------------------------------------------------------------------------
     def observations(self, cid: str, pose_set: str, instrument: str | None = None) -> Observations | None:
-        sql = ("SELECT o.pose, o.q, o.marker, o.x, o.y, o.z, o.qx, o.qy, o.qz, o.qw, o.sigma, o.instrument "
-               "FROM observations o JOIN poses p ON p.campaign=o.campaign AND p.idx=o.pose "
+        sql = ("SELECT o.pose, o.q, o.marker, o.x, o.y, o.z, o.qx, o.qy, o.qz, o.qw, o.sigma, o.instrument, "
+               "o.spread, o.repeats, o.crc FROM observations o JOIN poses p ON p.campaign=o.campaign AND p.idx=o.pose "
                "WHERE o.campaign=? AND p.pose_set=?")
         args: tuple[Any, ...] = (cid, pose_set)
         if instrument is not None:
@@ -207,6 +329,8 @@ class Journal:
             rows = self._db.execute(sql + " ORDER BY o.pose, o.marker", args).fetchall()
         if not rows:
             return None
+        for r in rows:
+            self._verify(cid, r)
         full = all(r[6] is not None for r in rows)
         return Observations(
             pose=np.array([r[0] for r in rows]), q=np.array([json.loads(r[1]) for r in rows]),
@@ -214,6 +338,19 @@ class Journal:
             quaternion=np.array([r[6:10] for r in rows], dtype=float) if full else None,
             sigma=np.array([r[10] for r in rows], dtype=float),
         )
+
+    def _verify(self, cid: str, r: tuple[Any, ...]) -> None:
+        if r[14] is None:  # recorded before checksums existed
+            return
+        values = (r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[12], r[13])
+        if row_checksum(cid, r[0], r[11], r[2], r[1], values) != r[14]:
+            raise JournalCorrupt(f"{self.path}: campaign {cid} pose {r[0]} ({r[11]}/{r[2]}): the stored observation "
+                                 "fails its checksum (the file was changed or damaged); not used")
+
+    def verify(self, cid: str) -> None:
+        """Check every observation row of a campaign against its checksum (JournalCorrupt otherwise)."""
+        for pose_set in ("calibration", "validation"):
+            self.observations(cid, pose_set)
 
     def instruments(self, cid: str) -> list[str]:
         with self._lock:
@@ -237,6 +374,47 @@ class Journal:
         with self._lock:
             rows = self._db.execute(sql + " ORDER BY seq", args).fetchall()
         return [(int(r[0]), r[1], json.loads(r[2])) for r in rows]
+
+
+def storage_problem(directory: Path) -> str:
+    """Why a pose could not be recorded in ``directory`` right now ('' when it can): a read-only file
+    system or less free space than :data:`MIN_FREE_BYTES`."""
+    try:
+        st = os.statvfs(directory)
+    except OSError as exc:
+        return f"state dir {directory}: {exc.strerror or exc}"
+    if st.f_flag & os.ST_RDONLY:
+        return f"state dir {directory} is on a read-only file system"
+    free = st.f_bavail * st.f_frsize
+    if free < MIN_FREE_BYTES:
+        return f"state dir {directory} has {free / 2**20:.1f} MiB free (at least {MIN_FREE_BYTES / 2**20:.0f} MiB needed)"
+    return ""
+
+
+MIN_FREE_BYTES = 16 * 2**20
+"""Free space the state dir must have before the robot is moved (a pose's records are a few kB; SQLite
+needs room for its -wal and checkpoints)."""
+
+
+def _open_readonly(path: Path) -> sqlite3.Connection:
+    """An existing journal, read without writing to it (JournalError: missing, not SQLite, not a journal)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError as exc:
+        raise JournalError(f"{path}: cannot read the journal: {exc.strerror or exc}") from None
+    if head != SQLITE_MAGIC:
+        raise JournalError(f"{path}: not a calsvc journal (not an SQLite file)")
+    try:
+        db = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, check_same_thread=False,
+                             isolation_level=None)
+        tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    except sqlite3.DatabaseError as exc:
+        raise JournalError(f"{path}: cannot read the journal: {exc}") from None
+    if not {"campaigns", "poses", "observations"} <= tables:
+        db.close()
+        raise JournalError(f"{path}: an SQLite file but not a calsvc journal (no campaigns table)")
+    return db
 
 
 def _campaign(r: tuple[Any, ...]) -> CampaignRow:

@@ -25,8 +25,11 @@ from calsvc.errors import LimitViolation
 PoseSet = Literal["calibration", "validation"]
 
 
+Seed = Annotated[int, Field(ge=0, le=2**63 - 1, description="a NumPy seed: 0 .. 2**63 - 1")]
+
+
 class _Spec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class MottaPlan(_Spec):
@@ -38,7 +41,7 @@ class MottaPlan(_Spec):
         default=None, min_length=5, max_length=5,
         description="five cube centres in the robot base frame, three central then two external "
         "(default: placed from the robot's reach)")
-    seed: int = Field(default=0, description="seeds the IK start configurations (wrist attitudes)")
+    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="seeds the IK start configurations (wrist attitudes)")
 
 
 class GridPlan(_Spec):
@@ -46,7 +49,7 @@ class GridPlan(_Spec):
     min: tuple[float, float, float]
     max: tuple[float, float, float]
     counts: tuple[int, int, int] = (3, 3, 3)
-    seed: int = 0
+    seed: Seed = 0
 
     @model_validator(mode="after")
     def _bounded(self) -> GridPlan:
@@ -60,7 +63,7 @@ class RandomPlan(_Spec):
 
     kind: Literal["random"] = "random"
     count: int = Field(gt=0, le=100000)
-    seed: int = 0
+    seed: Seed = 0
     space: Literal["joint", "cartesian"] = "joint"
     box_min: tuple[float, float, float] | None = None
     box_max: tuple[float, float, float] | None = None
@@ -70,7 +73,8 @@ class RandomPlan(_Spec):
 
 class JointsPlan(_Spec):
     kind: Literal["joints"] = "joints"
-    poses: list[list[float]] = Field(min_length=1, max_length=100000, description="joint targets in radians, chain order")
+    poses: list[Annotated[list[float], Field(max_length=64)]] = Field(
+        min_length=1, max_length=100000, description="joint targets in radians, chain order")
 
     @model_validator(mode="after")
     def _finite(self) -> JointsPlan:
@@ -84,7 +88,8 @@ class FilePlan(_Spec):
     """A CSV of joint targets: header q1..qN, optional 'set' (calibration/validation) and 'region'."""
 
     kind: Literal["file"] = "file"
-    path: str
+    path: str = Field(min_length=1, max_length=4096, pattern=r"^[^\x00]*$",
+                      description="a file in STATE_DIR/plans")
 
 
 PlanSpec = Annotated[MottaPlan | GridPlan | RandomPlan | JointsPlan | FilePlan, Field(discriminator="kind")]

@@ -22,7 +22,8 @@ DEFAULT_SCHEMA_DIR = Path("docs/schemas")
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser("serve", help="run the calibration daemon")
     p.add_argument("--config", type=Path, required=True, help="calsvc.toml")
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", default="INFO", type=str.upper,
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"], help="log threshold (default INFO)")
     p.add_argument("--json", action="store_true", help="log one JSON object per line (for journald/log shippers)")
     p.set_defaults(func=run_serve)
 
@@ -95,13 +96,14 @@ def _client_args(p: argparse.ArgumentParser) -> None:
 
 # --- serve / schema -----------------------------------------------------------------------------
 def run_serve(args: argparse.Namespace) -> int:
+    from calsvc.campaign.journal import JournalError
     from calsvc.config import ConfigError, load_config
-    from calsvc.daemon import Daemon
+    from calsvc.daemon import Daemon, StateDirInUse
 
     handler = logging.StreamHandler()
     handler.setFormatter(JsonFormatter() if args.json else
                          logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    logging.basicConfig(level=args.log_level.upper(), handlers=[handler])
+    logging.basicConfig(level=args.log_level, handlers=[handler])
     try:
         config = load_config(args.config)
     except ConfigError as exc:
@@ -109,9 +111,17 @@ def run_serve(args: argparse.Namespace) -> int:
     daemon = Daemon(config)
     try:
         daemon.start()
+    except StateDirInUse as exc:
+        daemon.stop()
+        raise UsageError(str(exc)) from None
+    except JournalError as exc:  # the journal disagrees with the state dir: refuse, say so
+        daemon.stop()
+        print(f"calsvc serve: error: {exc}", file=sys.stderr)
+        return 1
     except Exception as exc:  # zenoh cannot listen, the state directory is not writable, ...
         daemon.stop()
-        print(f"calsvc serve: error: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
+        first = (str(exc).splitlines() or [""])[0]
+        print(f"calsvc serve: error: cannot start: {type(exc).__name__}: {first}", file=sys.stderr)
         return 1
     daemon.serve_forever()
     return 0
@@ -421,6 +431,7 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
     from calsvc.bus.rpc import call
 
     latest: list[ProgressMsg] = []
+    printed: list[str] = []
     changed = threading.Event()
 
     def on_progress(sample: Any) -> None:
@@ -452,12 +463,18 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
                 for msg in msgs:
                     if as_json:
                         print(msg.model_dump_json(), flush=True)
+                        printed.append(msg.status)
                     bar.update(task, completed=msg.done, description=f"{campaign} {msg.status}",
                                figures=_figures(msg))
                 if not msgs or msgs[-1].status in FINAL or msgs[-1].status in ("paused", "identifying"):
                     info = status()
                     if info.status == "paused" and not as_json:
                         bar.update(task, description=f"{campaign} paused: {info.reason}")
+        if as_json and (not printed or printed[-1] != info.status):  # ended before any publication came
+            after = {s: ph["after"] for s, ph in info.statistics.items()} if info.statistics else None
+            print(ProgressMsg(campaign=info.id, status=info.status, reason=info.reason, total=info.total,
+                              done=info.measured + info.skipped, measured=info.measured, skipped=info.skipped,
+                              after=after).model_dump_json(), flush=True)
         if not as_json and not quiet:
             print_summary(info, console)
         return info
