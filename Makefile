@@ -4,9 +4,10 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 PLUGINS := $(wildcard plugins/*/pyproject.toml)
 
-# Debian packages some tests drive: headless Chromium (the HTML report) and systemd-analyze
-# (the unit file). Installed when missing and we are root with apt; elsewhere those tests say why.
-SYSTEM_PACKAGES := chromium:chromium systemd-analyze:systemd
+# Debian packages some tests drive: headless Chromium (the HTML report; with chromedriver, the
+# console) and systemd-analyze (the unit file). Installed when missing and we are root with apt;
+# elsewhere those tests say why.
+SYSTEM_PACKAGES := chromium:chromium chromedriver:chromium-driver systemd-analyze:systemd
 
 .PHONY: setup system-deps demo test lint clean bench
 
@@ -15,7 +16,7 @@ $(BIN)/activate:
 	$(BIN)/pip install -q --upgrade pip setuptools wheel
 
 setup: $(BIN)/activate
-	$(BIN)/pip install -q -e ".[dev]" -e ./protocols $(foreach p,$(PLUGINS),-e "./$(dir $(p))[test]")
+	$(BIN)/pip install -q -e ".[dev,console]" -e ./protocols $(foreach p,$(PLUGINS),-e "./$(dir $(p))[test]")
 
 demo: setup
 	$(BIN)/calsvc demo

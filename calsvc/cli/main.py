@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "calsvc.cli.design",
     "calsvc.cli.compensate",
     "calsvc.cli.regional",
+    "calsvc.cli.console",
 ]
 
 

@@ -1,0 +1,182 @@
+"""The console in headless Chromium (Selenium) against a daemon on the ABB S3 + ROMER emulators.
+
+An operator signs in, runs a short campaign to its results and report, starts another, watches its
+progress advance live and presses the e-stop: the emulated robot starts no move after it. A viewer
+finds no controls, and a control POST forged with the viewer's own cookie and CSRF token gets 403.
+No page asks for anything outside the console's origin.
+
+CI installs Debian's ``chromium`` and ``chromium-driver`` (make system-deps); there a missing
+browser fails the test, elsewhere it skips with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+pytest.importorskip("starlette")
+from tests.console_support import Site, chromium_paths, sign_in, site, start_browser  # noqa: E402
+
+RUN = 20.0  # seconds: a campaign step on the emulators takes well under a second per pose
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Site]:
+    chromium_paths()
+    with site(tmp_path_factory.mktemp("console")) as s:
+        yield s
+
+
+@pytest.fixture()
+def driver(tmp_path: Path) -> Iterator[Any]:
+    d = start_browser(tmp_path / "profile")
+    d.set_page_load_timeout(30)
+    try:
+        yield d
+    finally:
+        d.quit()
+
+
+def wait(driver: Any, condition: Any, timeout: float = RUN, what: str = "") -> Any:
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    return WebDriverWait(driver, timeout, poll_frequency=0.05).until(condition, what)
+
+
+def text_of(driver: Any, element_id: str) -> str:
+    from selenium.webdriver.common.by import By
+
+    return str(driver.find_element(By.ID, element_id).text)
+
+
+def foreign_requests(driver: Any, origin: str) -> list[str]:
+    """URLs the browser asked for (network log and the page's resource timing) that are not the console's.
+
+    chrome:// URLs are the browser's own first tab, served from inside the browser (no network)."""
+    urls = []
+    for entry in driver.get_log("performance"):
+        msg = json.loads(entry["message"])["message"]
+        if msg.get("method") == "Network.requestWillBeSent":
+            urls += [msg["params"]["request"]["url"], msg["params"].get("documentURL", "about:blank")]
+    urls += driver.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
+    assert urls, "the performance log recorded no request at all"
+    return [u for u in urls if not (u.startswith((origin + "/", "data:", "chrome://")) or u == "about:blank")]
+
+
+def test_operator_runs_a_campaign_sees_it_live_and_the_estop_stops_the_robot(live: Site, driver: Any) -> None:
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select
+
+    seen: list[str] = []
+    sign_in(driver, live.url, "olga")
+    wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#cells article[data-cell='motta']"), what="the cell card")
+    card = driver.find_element(By.ID, "cell-motta")
+    assert "robot" in card.text and "romer" in card.text and "abb-s3" in card.text
+    seen += foreign_requests(driver, live.url)
+
+    # A short campaign to its end: the results page, the report and the downloads.
+    driver.find_element(By.LINK_TEXT, "motta").click()
+    wait(driver, lambda d: d.find_elements(By.ID, "start-form"), what="the start form")
+    Select(driver.find_element(By.ID, "plan")).select_by_value("random")
+    for name, value in (("count", "12"), ("validation", "6"), ("seed", "4")):
+        field = driver.find_element(By.NAME, name)
+        field.clear()
+        field.send_keys(value)
+    driver.find_element(By.ID, "start").click()
+    wait(driver, lambda d: "/campaigns/motta-" in d.current_url, what="the live page")
+    wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "done", timeout=60,
+         what="the short campaign to finish")
+    assert text_of(driver, "progress-text") == "18/18"
+    assert int(driver.find_element(By.ID, "chart").get_attribute("data-points")) >= 8
+    assert "validation" in text_of(driver, "errors") and "after" in text_of(driver, "errors")
+    seen += foreign_requests(driver, live.url)
+    driver.find_element(By.LINK_TEXT, "Results and report →").click()
+    wait(driver, lambda d: d.find_elements(By.ID, "downloads"), what="the results page")
+    links = [a.get_attribute("href") for a in driver.find_elements(By.CSS_SELECTOR, "#downloads a")]
+    assert [u.rsplit("/", 1)[1] for u in links] == ["cell.urdf", "robot.urdf", "errors.csv", "report.json"]
+    driver.switch_to.frame(driver.find_element(By.ID, "report"))
+    wait(driver, lambda d: "Calibration report" in d.find_element(By.TAG_NAME, "h1").text, timeout=60,
+         what="the report in its frame")
+    images = driver.execute_script("return Array.from(document.images, i => [i.complete, i.naturalWidth])")
+    assert len(images) >= 4 and all(ok and w > 300 for ok, w in images), images
+    driver.switch_to.default_content()
+    seen += foreign_requests(driver, live.url)
+    csv = driver.execute_script("return fetch(arguments[0]).then(r => r.text())", links[2])
+    assert csv.splitlines()[0].startswith("set,") or "," in csv.splitlines()[0]
+    assert len(csv.splitlines()) > 10
+
+    # A long campaign: progress advances live, then the e-stop.
+    driver.get(live.url + "/cells/motta")
+    wait(driver, lambda d: d.find_elements(By.ID, "start-form"), what="the start form")
+    Select(driver.find_element(By.ID, "plan")).select_by_value("random")
+    count = driver.find_element(By.NAME, "count")
+    count.clear()
+    count.send_keys("400")
+    driver.find_element(By.ID, "start").click()
+    wait(driver, lambda d: "/campaigns/motta-" in d.current_url, what="the live page")
+    cid = driver.current_url.rsplit("/", 1)[1]
+    done = lambda d: int(d.find_element(By.ID, "progress-text").get_attribute("data-done") or 0)  # noqa: E731
+    wait(driver, lambda d: done(d) >= 2, what="a first pose")
+    first = done(driver)
+    wait(driver, lambda d: done(d) >= first + 3, what="progress to advance without a reload")
+    assert text_of(driver, "status") == "running"
+    driver.find_element(By.ID, "estop").click()
+    wait(driver, lambda d: "E-STOP: motta: robot stopped" in text_of(d, "toast"), timeout=10, what="the e-stop reply")
+    pressed = time.monotonic()
+    wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "paused", what="paused")
+    time.sleep(1.0)  # a robot told to stop must stay stopped
+    with live.moves.lock:
+        stops = [t for t in live.moves.stops if t <= pressed]
+        after = [t for t in live.moves.moves if t > stops[-1]]
+    assert stops, "the e-stop never reached the robot"
+    assert after == [], f"{len(after)} moves started after the e-stop"
+    assert not live.daemon.cells["motta"].world.moving()
+    info = live.daemon.cells["motta"].info(live.daemon.cells["motta"].campaign_row(cid))
+    assert info.status == "paused" and "emergency stop" in info.reason and info.measured < 400
+    seen += foreign_requests(driver, live.url)
+    assert seen == [], f"requests outside the console's origin: {seen}"
+    # Leave the cell idle for the other test.
+    driver.find_element(By.ID, "abort").click()
+    driver.switch_to.alert.accept()
+    wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "aborted", timeout=40,
+         what="aborted")
+
+
+def test_viewer_sees_no_controls_and_a_forged_control_post_is_refused(live: Site, driver: Any) -> None:
+    from selenium.webdriver.common.by import By
+
+    sign_in(driver, live.url, "victor")
+    wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#cells article[data-cell='motta']"), what="the cell card")
+    assert driver.find_element(By.ID, "estop").is_enabled()  # the e-stop is everyone's
+    driver.get(live.url + "/cells/motta")
+    wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#campaigns tr[data-campaign]"), what="the campaign list")
+    assert driver.find_elements(By.ID, "start-form") == [] and driver.find_elements(By.TAG_NAME, "form") != []
+    rows = driver.find_elements(By.CSS_SELECTOR, "#campaigns tr[data-campaign]")
+    assert any("done" in r.text for r in rows) and any("aborted" in r.text for r in rows)
+    cid = rows[0].get_attribute("data-campaign")
+    driver.get(f"{live.url}/cells/motta/campaigns/{cid}")
+    wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status"), what="the live page")
+    buttons = [b.text.strip() for b in driver.find_elements(By.TAG_NAME, "button")]
+    assert buttons == ["Sign out", "E-STOP"], buttons
+    for control in ("pause", "resume", "abort", "controls", "start"):
+        assert driver.find_elements(By.ID, control) == [], control
+    before = len(live.moves.moves)
+    # The viewer's own session and CSRF token, a request the page never offers: refused by the server.
+    reply = driver.execute_script("""
+        const csrf = document.querySelector('meta[name=csrf]').content;
+        const post = (url, body) => fetch(url, {method: 'POST', headers: {'content-type': 'application/json',
+            'x-csrf-token': csrf}, body: JSON.stringify(body)}).then(async r => [r.status, await r.text()]);
+        return Promise.all([post('/api/cells/motta/campaigns', {plan: 'random', count: 5}),
+                            post(`/api/cells/motta/campaigns/${arguments[0]}/resume`, {}),
+                            post(`/api/cells/motta/campaigns/${arguments[0]}/abort`, {})]);""", cid)
+    for status, text in reply:
+        assert status == 403 and "viewer" in text, (status, text)
+    listing = live.daemon.journal.campaigns("motta")  # type: ignore[union-attr]
+    assert len(listing) == 2 and all(c.status in ("done", "aborted") for c in listing)
+    assert len(live.moves.moves) == before
+    assert foreign_requests(driver, live.url) == []
