@@ -36,6 +36,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "design": ("calsvc.cli.design", "choose calibration poses (D-optimal / O1-O5) and predict the accuracy"),
     "compensate": ("calsvc.cli.compensate", "corrected joint / filtered Cartesian targets from a calibrated model"),
     "regional": ("calsvc.cli.regional", "non-parametric regional calibration: per-region TCP offsets"),
+    "predict": ("calsvc.cli.predict", "predicted marker positions for joint values, with every model term"),
+    "console": ("calsvc.cli.console", "the operator console: a web app on the mesh (live campaigns, role controls)"),
 }
 
 COMMAND_MODULES = [
@@ -49,6 +51,7 @@ COMMAND_MODULES = [
     "calsvc.cli.compensate",
     "calsvc.cli.regional",
     "calsvc.cli.predict",
+    "calsvc.cli.console",
 ]
 """Every command module. One whose commands are not in ``COMMANDS`` is imported eagerly (slow but correct)."""
 
