@@ -8,17 +8,20 @@ from __future__ import annotations
 import argparse
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from calsvc.cli.main import UsageError
-from calsvc.core.calibrated import CalibratedModel, from_result
-from calsvc.core.identify import CalibrationResult, IdentifyOptions
-from calsvc.core.observations import Observations
-from calsvc.core.selection import DESCRIPTIONS, LEVELS, Selection, fit_level, select_model
-from calsvc.io.modelfile import GravitySpec, model_document
-from calsvc.io.models import ModelSource
+from calsvc.core.levels import DESCRIPTIONS, LEVELS
+
+if TYPE_CHECKING:  # the core is imported when identify runs, so --help stays quick
+    from calsvc.core.calibrated import CalibratedModel
+    from calsvc.core.identify import CalibrationResult, IdentifyOptions
+    from calsvc.core.observations import Observations
+    from calsvc.core.selection import Selection
+    from calsvc.io.modelfile import GravitySpec
+    from calsvc.io.models import ModelSource
 
 
 def add_options(p: argparse.ArgumentParser) -> None:
@@ -51,6 +54,8 @@ class LevelFit:
 
     @property
     def calibrated(self) -> CalibratedModel:
+        from calsvc.core.calibrated import from_result
+
         return from_result(self.result, self.level)
 
     def report_extra(self, robot: str) -> dict[str, Any]:
@@ -64,7 +69,7 @@ class LevelFit:
         """Extra result files: model.json (and the gravity URDF of a compliant model)."""
         import json
 
-        from calsvc.io.modelfile import FILENAME, GRAVITY_URDF
+        from calsvc.io.modelfile import FILENAME, GRAVITY_URDF, model_document
 
         doc = model_document(self.calibrated, robot, self.gravity)
         out = {FILENAME: json.dumps(doc, indent=2) + "\n"}
@@ -77,6 +82,9 @@ def identify_level(args: argparse.Namespace, source: ModelSource, cal: Observati
                    markers: Mapping[str, np.ndarray], options: IdentifyOptions,
                    base0: np.ndarray | None = None) -> LevelFit:
     """Fit the requested level, or choose one by cross-validation (``--model auto``)."""
+    from calsvc.core.selection import fit_level, select_model
+    from calsvc.io.modelfile import GravitySpec
+
     if args.payload < 0 or not np.isfinite(args.payload):
         raise UsageError(f"--payload {args.payload}: expected a mass in kg >= 0")
     if args.folds < 2:

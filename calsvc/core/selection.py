@@ -33,19 +33,9 @@ from calsvc.core.compliance import CompliantErrorModel
 from calsvc.core.cyclic import CyclicErrorModel
 from calsvc.core.errormodel import ErrorModel
 from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate
+from calsvc.core.levels import DESCRIPTIONS, GEOMETRIC_LEVELS, LEVELS
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
-
-LEVELS: tuple[str, ...] = ("nominal", "frame", "offsets", "geometric", "compliance", "cyclic")
-DESCRIPTIONS: dict[str, str] = {
-    "nominal": "nominal kinematics, base fitted",
-    "frame": "+ marker offsets",
-    "offsets": "+ joint offsets",
-    "geometric": "full geometric",
-    "compliance": "+ joint compliance",
-    "cyclic": "+ cyclic joint errors (1x, 2x)",
-}
-GEOMETRIC_LEVELS = ("nominal", "frame", "offsets", "geometric")
 
 
 def _matches(name: str, patterns: Sequence[str]) -> bool:
