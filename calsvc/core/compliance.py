@@ -166,8 +166,8 @@ class CompliantErrorModel(ErrorModel):
         for c, j, basis in terms:
             delta[:, j] += x[c] * basis
         deflected = dataclasses.replace(obs, q=obs.q + delta)
-        poses, jac = super()._evaluate(x, deflected, jacobian)  # every column: joint terms need the joints
-        if jacobian:
+        poses, jac = super()._evaluate(x, deflected, jacobian, joints)
+        if jacobian and joints:
             # A joint's q0 column is the derivative with respect to its output angle.
             for c, j, basis in terms:
                 jac[:, :, c] = jac[:, :, 6 + 6 * j + 5] * basis[:, None]

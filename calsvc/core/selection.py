@@ -32,7 +32,7 @@ from calsvc.core.chain import SerialChain
 from calsvc.core.compliance import CompliantErrorModel
 from calsvc.core.cyclic import CyclicErrorModel
 from calsvc.core.errormodel import ErrorModel
-from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate
+from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate, initial_base
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
 
@@ -268,6 +268,8 @@ def select_model(
         raise ValueError(f"unknown model levels {unknown}; levels: {', '.join(LEVELS)}")
     ordered = [lv for lv in LEVELS if lv in levels]
     obs = observations
+    if base0 is None:  # one registration for every level
+        base0 = initial_base(chain, obs, dict(marker0 or {}))
     fold = pose_folds(obs.pose, folds, seed)
     k = len(np.unique(fold))
     fits: dict[str, CalibrationResult] = {}
