@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -24,6 +25,8 @@ from calsvc.core import se3
 from calsvc.core.chain import SerialChain
 from calsvc.core.compensation import CompensationModel, corrected_joints, filtered_targets, to_base
 from calsvc.core.urdf import UrdfError, chain_from_urdf
+from calsvc.io.modelfile import FILENAME as MODEL_FILE
+from calsvc.io.modelfile import read_model_file
 from calsvc.io.observations import InputError
 
 
@@ -151,7 +154,10 @@ def load_compensation_model(directory: Path, marker: str | None = None, tcp: np.
     nominal = _nominal(report, tip, nominal_robot) if need_nominal else calibrated
     if nominal.dof != calibrated.dof:
         raise InputError(f"the nominal model has {nominal.dof} joints, the calibrated one {calibrated.dof}")
-    return CompensationModel(calibrated=calibrated, nominal=nominal, tool=tool, base_in_measurement=base_t)
+    # Joint compliance and cyclic joint errors (model.json): the command is corrected for them too.
+    deflection = read_model_file(directory).deflection() if (directory / MODEL_FILE).exists() else None
+    return CompensationModel(calibrated=calibrated, nominal=nominal, tool=tool, base_in_measurement=base_t,
+                             deflection=deflection)
 
 
 def run_compensate(args: argparse.Namespace) -> int:
@@ -160,7 +166,7 @@ def run_compensate(args: argparse.Namespace) -> int:
                                     need_nominal=args.mode == "filtered")
     if args.controller_tcp:
         controller_tcp = se3.transform(model.tool[:3, :3], parse_vector(args.controller_tcp, 3, "--controller-tcp"))
-        model = CompensationModel(model.calibrated, model.nominal, model.tool, controller_tcp, model.base_in_measurement)
+        model = dataclasses.replace(model, nominal_tool=controller_tcp)
     head, rows = read_numeric_csv(args.targets, ["x", "y", "z"], text_columns=("id",))
     quat_cols = ["qx", "qy", "qz", "qw"]
     full = all(c in head for c in quat_cols)

@@ -1,8 +1,9 @@
 """Compensation: turning an identified model into targets a real controller can use.
 
 - :func:`corrected_joints` — joint targets from inverse kinematics on the *calibrated* model: send
-  them as joint moves and the real robot puts its tool where it is wanted (with a compliant
-  calibration, the command is the IK solution minus the joint deflection it will suffer);
+  them as joint moves and the real robot puts its tool where it is wanted (with joint compliance
+  or cyclic joint errors in the model, the command is the IK solution minus the joint error it
+  will suffer: ``CompensationModel.deflection``, e.g. :meth:`calsvc.core.calibrated.CalibratedModel.joint_error`);
 - :func:`filtered_targets` — for controllers that take Cartesian targets and solve them with
   their own (nominal) model: the pose to send so that the real robot arrives at the desired one.
   Fixed-point iteration ``target' <- target' + (desired - calibrated_fk(nominal_ik(target')))``
@@ -139,7 +140,8 @@ def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | No
         q, _, conv = _ik(model.calibrated, t[i], np.array(tries), model.tool)
         previous = q
         q = model.command_for(q)
-        q_out[i], ok[i] = q, conv
+        # The command for a deflecting joint differs from the IK solution: it too must be in range.
+        q_out[i], ok[i] = q, conv and bool(model.calibrated.within_limits(q))
         reached = model.real_tool(q)
         residual[i] = float(np.linalg.norm(reached[:3, 3] - (t[i] if t[i].shape == (3,) else t[i][:3, 3])))
     return Compensated(q_out, t, residual, ok)
