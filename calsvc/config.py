@@ -82,6 +82,12 @@ class ModelConfig(_Model):
     robot: str | None = Field(default=None, description="bundled model name (see `calsvc robots`)")
     urdf: Path | None = Field(default=None, description="nominal URDF (with `tip`)")
     tip: str | None = Field(default=None, description="the frame the markers hang from")
+    level: Literal["auto", "nominal", "frame", "offsets", "geometric", "compliance", "cyclic"] = Field(
+        default="auto", description="model level identified after a campaign; auto: chosen by cross-validation")
+    folds: int = Field(default=5, ge=2, description="cross-validation folds of level = auto")
+    payload: float = Field(default=0.0, ge=0, description="kg at the tip: gravity torques of the compliance levels")
+    payload_com: tuple[float, float, float] = Field(default=(0.0, 0.0, 0.0),
+                                                    description="payload centre of mass in the tip frame (m)")
 
     @model_validator(mode="after")
     def _one_source(self) -> ModelConfig:

@@ -330,7 +330,8 @@ class Daemon:
         primary = next(iter(cell.devices.instruments)) if cell.devices else None
         try:
             summary, out = identify_campaign(self.journal, row.id, cell.name, cell.safety, cell.source.urdf,
-                                             cell.results_dir, primary, request.loss, cell.source.origin)
+                                             cell.results_dir, primary, request.loss, cell.source.origin,
+                                             model=cell.config.model)
         except (InsufficientData, ValueError) as exc:
             raise CellError("failed", f"identification: {exc}") from None
         self.journal.set_status(row.id, "done", "", result_dir=str(out), summary=summary)
@@ -390,20 +391,30 @@ class Daemon:
                                     tol=1e-7)[0] for p, s in zip(pts, seeds_cal, strict=True)]
         else:
             corrected = nominal
+        # IK gives the joint outputs on the calibrated geometry; the commands also undo the joint
+        # compliance and cyclic errors of the complete model (none for a geometric one).
+        from calsvc.core.compensation import CompensationModel
+
+        deflection = cal.model.deflection() if cal is not None and cal.model is not None else None
+        commands = [r.q for r in corrected]
+        if cal is not None and deflection is not None:
+            comp = CompensationModel(calibrated=cal.chain, nominal=cell.safety.chain, deflection=deflection)
+            commands = [comp.command_for(r.q) for r in corrected]
         targets = None
         if request.mode == "cartesian":
             if cal is None:
                 raise CellError("unavailable", "mode 'cartesian' needs a calibration")
-            from calsvc.core.compensation import CompensationModel, filtered_targets
+            from calsvc.core.compensation import filtered_targets
 
             model = CompensationModel(
                 calibrated=cal.chain, nominal=cell.safety.chain,
                 tool=se3.transform(translation=cal.markers[marker]),
-                nominal_tool=se3.transform(translation=nominal_markers[marker]))
+                nominal_tool=se3.transform(translation=nominal_markers[marker]), deflection=deflection)
             filtered = filtered_targets(model, pts, np.array([r.q for r in corrected]))
             targets = [(float(p[0]), float(p[1]), float(p[2])) for p in filtered.targets]
         return CompensateReply(
-            calibrated=cal is not None, joints=[[float(v) for v in r.q] for r in corrected],
+            calibrated=cal is not None, joints=[[float(v) for v in q] for q in commands],
             nominal_joints=[[float(v) for v in r.q] for r in nominal],
             residual=[r.error for r in corrected],
-            reachable=[bool(r.converged and cell.safety.ok(r.q)) for r in corrected], targets=targets)
+            reachable=[bool(r.converged and cell.safety.ok(q)) for r, q in zip(corrected, commands, strict=True)],
+            targets=targets)

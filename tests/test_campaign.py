@@ -276,7 +276,7 @@ def test_identification_after_the_poses_writes_the_result_dir(tmp_path: Path) ->
     row = journal.campaign("c1")
     assert row is not None and row.status == "done", row.reason
     out = Path(str(row.result_dir))
-    assert {p.name for p in out.iterdir()} == {"cell.urdf", "robot.urdf", "report.json", "errors.csv"}
+    assert {p.name for p in out.iterdir()} == {"cell.urdf", "robot.urdf", "report.json", "errors.csv", "model.json"}
     assert row.summary is not None and row.summary["statistics"]["validation"]["after"]["mean"] < 0.15e-3
     last = [m for t, m in emitted if t == "progress"][-1]
     assert last.status == "done" and last.after is not None and last.live_error is not None

@@ -19,7 +19,11 @@ from calsvc.campaign.journal import CampaignRow, Journal
 from calsvc.campaign.plans import FilePlan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model
+from calsvc.core.calibrated import CalibratedModel
 from calsvc.core.chain import SerialChain
+from calsvc.io.modelfile import FILENAME as MODEL_FILE
+from calsvc.io.modelfile import read_model_file
+from calsvc.io.observations import InputError
 from calsvc.plugins import Registry
 
 log = logging.getLogger("calsvc.cell")
@@ -39,6 +43,8 @@ class Calibration:
     base: np.ndarray
     markers: dict[str, np.ndarray]
     report: dict[str, Any]
+    model: CalibratedModel | None = None
+    """Every identified term (model.json): compliance and cyclic joint errors for compensation."""
 
 
 class CellRuntime:
@@ -298,8 +304,14 @@ class CellRuntime:
             return se3.transform(se3.quat_to_matrix(np.array(d["quaternion"])), np.array(d["xyz"]))
 
         markers = {m: pose(v) for m, v in report["markers"].items()}
+        model = None
+        if (out / MODEL_FILE).exists():
+            try:
+                model = read_model_file(out)
+            except InputError as exc:
+                log.warning("cell %s: compensating with the geometry only: %s", self.name, exc)
         self.calibration = Calibration(row.id, out, chain, pose(report["base_in_measurement"]),
-                                       {m: t[:3, 3] for m, t in markers.items()}, report)
+                                       {m: t[:3, 3] for m, t in markers.items()}, report, model)
 
 
 def _resolve(table: dict[str, Any], addresses: dict[str, str]) -> dict[str, Any]:

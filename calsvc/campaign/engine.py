@@ -24,9 +24,9 @@ from pydantic import BaseModel
 from calsvc.bus.messages import Document, JointsMsg, MeasurementMsg, Progress, Stats
 from calsvc.campaign.journal import Journal, ObservationRow, PoseRow
 from calsvc.campaign.safety import Safety
-from calsvc.config import CellConfig
+from calsvc.config import CellConfig, ModelConfig
 from calsvc.core.frames import register
-from calsvc.core.identify import InsufficientData, calibrate
+from calsvc.core.identify import InsufficientData
 from calsvc.core.stats import error_stats, position_errors
 from calsvc.errors import DeviceError, DeviceTimeout, LimitViolation, NotSupported
 from calsvc.plugins import Instrument, JointSensor, RobotDriver, merge_joints
@@ -414,7 +414,7 @@ class Runner:
         try:
             summary, out = identify_campaign(self.journal, self.campaign, self.cell, self.safety,
                                              self.source_urdf, self.results_dir, self.primary,
-                                             source=self.model_origin)
+                                             source=self.model_origin, model=self.config.model)
         except (InsufficientData, ValueError) as exc:
             self._finish("failed", f"identification: {exc}")
             return
@@ -429,9 +429,15 @@ def _after(summary: dict[str, Any] | None) -> dict[str, Stats] | None:
 
 def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety, source_urdf: str,
                       results_dir: Path, instrument: str | None = None,
-                      loss: str = "linear", source: str = "") -> tuple[dict[str, Any], Path]:
-    """Identify from the journalled calibration poses, validate on the held-out ones, write the result dir."""
+                      loss: str = "linear", source: str = "", model: ModelConfig | None = None,
+                      ) -> tuple[dict[str, Any], Path]:
+    """Identify from the journalled calibration poses, validate on the held-out ones, write the result dir.
+
+    ``model`` (the cell's model table) gives the level (default auto), folds and payload.
+    """
     from calsvc.core.identify import IdentifyOptions
+    from calsvc.core.selection import identify
+    from calsvc.io.modelfile import GravitySpec, model_files
     from calsvc.io.results import write_result_dir
 
     cal = journal.observations(campaign, "calibration", instrument)
@@ -439,12 +445,26 @@ def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety
         raise InsufficientData("no calibration pose was measured")
     val = journal.observations(campaign, "validation", instrument)
     # The model's own chain: its limits (not the cell's tighter ones) bound the identifiability probe.
-    result = calibrate(safety.nominal, cal, val, marker0=safety.markers,
-                       options=IdentifyOptions(loss=loss))  # type: ignore[arg-type]
+    level = model.level if model is not None else "auto"
+    gravity: GravitySpec | None = GravitySpec(source_urdf, model.payload if model else 0.0,
+                                              model.payload_com if model else (0.0, 0.0, 0.0))
+    try:
+        torques = gravity.torques(safety.nominal) if gravity is not None else None
+    except (ValueError, RuntimeError):
+        gravity = torques = None
+    result, selection = identify(level, safety.nominal, cal, val, marker0=safety.markers,
+                                 options=IdentifyOptions(loss=loss),  # type: ignore[arg-type]
+                                 torques=torques, folds=model.folds if model is not None else 5)
+    chosen = selection.chosen if selection is not None else level
     out = results_dir / cell / campaign
     labels = {p.idx: p.region for p in journal.poses(campaign)}
-    write_result_dir(result, source_urdf, out, extra={"campaign": campaign, "cell": cell, "model_source": source},
-                     observations=(cal, val), regions={"calibration": labels, "validation": labels})
+    extra: dict[str, Any] = {"campaign": campaign, "cell": cell, "model_source": source, "model_level": chosen,
+                             "model_file": "model.json"}
+    if selection is not None:
+        extra["model_selection"] = selection.report()
+    write_result_dir(result, source_urdf, out, extra=extra, observations=(cal, val),
+                     regions={"calibration": labels, "validation": labels},
+                     files=model_files(result, chosen, safety.nominal.name, gravity))
     report = result.report()
     summary = {"statistics": report["statistics"], "identifiable": report["identifiable"],
                "condition_number": report["condition_number"], "warnings": report["warnings"]}

@@ -16,8 +16,8 @@ from calsvc.cli.main import UsageError
 from calsvc.core.calibrated import CalibratedModel, from_result
 from calsvc.core.identify import CalibrationResult, IdentifyOptions
 from calsvc.core.observations import Observations
-from calsvc.core.selection import DESCRIPTIONS, LEVELS, Selection, fit_level, select_model
-from calsvc.io.modelfile import GravitySpec, model_document
+from calsvc.core.selection import DESCRIPTIONS, LEVELS, Selection, identify
+from calsvc.io.modelfile import GravitySpec, model_files
 from calsvc.io.models import ModelSource
 
 
@@ -62,15 +62,7 @@ class LevelFit:
 
     def files(self, robot: str) -> dict[str, str]:
         """Extra result files: model.json (and the gravity URDF of a compliant model)."""
-        import json
-
-        from calsvc.io.modelfile import FILENAME, GRAVITY_URDF
-
-        doc = model_document(self.calibrated, robot, self.gravity)
-        out = {FILENAME: json.dumps(doc, indent=2) + "\n"}
-        if doc["gravity"] is not None and self.gravity is not None:
-            out[GRAVITY_URDF] = self.gravity.urdf
-        return out
+        return model_files(self.result, self.level, robot, self.gravity)
 
 
 def identify_level(args: argparse.Namespace, source: ModelSource, cal: Observations, val: Observations | None,
@@ -90,14 +82,9 @@ def identify_level(args: argparse.Namespace, source: ModelSource, cal: Observati
         if args.model in ("compliance", "cyclic") and args.payload > 0:
             raise UsageError(f"no gravity model for the compliance level: {exc}") from None
         gravity = None
-    if args.model == "auto":
-        selection = select_model(source.chain, cal, val, marker0=markers, options=options, torques=torques,
-                                 folds=args.folds)
-        result = selection.result
-        result.warnings.extend(selection.warnings)
-        return LevelFit(result, selection, gravity, selection.chosen)
-    result = fit_level(args.model, source.chain, cal, val, marker0=markers, options=options, torques=torques)
-    return LevelFit(result, None, gravity, args.model)
+    result, selection = identify(args.model, source.chain, cal, val, marker0=markers, options=options,
+                                 torques=torques, folds=args.folds)
+    return LevelFit(result, selection, gravity, selection.chosen if selection is not None else args.model)
 
 
 def print_selection(selection: Selection) -> None:

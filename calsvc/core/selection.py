@@ -333,3 +333,26 @@ def selection_warnings(selection: Selection, obs: Observations, validation: Obse
             out.append(f"validation RMS after calibration ({st['after'].rms * 1e3:.3f} mm) is worse than before "
                        f"({st['before'].rms * 1e3:.3f} mm): the model does not generalise to the validation poses")
     return out
+
+
+def identify(
+    level: str,
+    chain: SerialChain,
+    observations: Observations,
+    validation: Observations | None = None,
+    marker0: Mapping[str, Array] | None = None,
+    options: IdentifyOptions | None = None,
+    torques: Callable[[Array], Array] | None = None,
+    folds: int = 5,
+) -> tuple[CalibrationResult, Selection | None]:
+    """One level's calibration, or (``level='auto'``) the level chosen by :func:`select_model`.
+
+    With ``auto`` the selection's warnings are added to the result's.
+    """
+    if level == "auto":
+        selection = select_model(chain, observations, validation, marker0, options=options, torques=torques,
+                                 folds=folds)
+        result = selection.result
+        result.warnings.extend(w for w in selection.warnings if w not in result.warnings)
+        return result, selection
+    return fit_level(level, chain, observations, validation, marker0, options=options, torques=torques), None

@@ -209,3 +209,14 @@ def read_model_file(directory: Path) -> CalibratedModel:
                            markers=markers, full_pose=bool(doc.get("full_pose", False)),
                            level=str(doc.get("level", "geometric")), compliance=compliance, cyclic=cyclic,
                            torques=torques)
+
+
+def model_files(result: Any, level: str, robot: str, gravity: GravitySpec | None) -> dict[str, str]:
+    """The extra files of a result directory: model.json (and the gravity URDF of a compliant model)."""
+    from calsvc.core.calibrated import from_result
+
+    doc = model_document(from_result(result, level), robot, gravity)
+    out = {FILENAME: json.dumps(doc, indent=2) + "\n"}
+    if doc["gravity"] is not None and gravity is not None:
+        out[GRAVITY_URDF] = gravity.urdf
+    return out
