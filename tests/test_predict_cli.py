@@ -119,3 +119,15 @@ def test_predict_names_a_broken_model_file(identified: tuple[Path, Path, World, 
     assert "model.json: joints[2].axis: not a unit vector" in capsys.readouterr().err
     assert main(["predict", str(tmp_path), "--joints", str(d / "cal.csv"), "--out", str(tmp_path / "p.csv")]) == 2
     assert "no model.json" in capsys.readouterr().err
+
+
+def test_html_report_shows_the_level_table(identified: tuple[Path, Path, World, Path, np.ndarray],
+                                           tmp_path: Path) -> None:
+    _, out, _, _, _ = identified
+    page = tmp_path / "r.html"
+    assert main(["report", str(out), "--out", str(page), "--quiet"]) == 0
+    text = page.read_text()
+    assert "<h2>Model</h2>" in text and "Level <b>cyclic</b>, chosen by 5-fold cross-validation" in text
+    for level in ("nominal", "frame", "offsets", "geometric", "compliance", "cyclic"):
+        assert f"<td>{level}</td>" in text
+    assert "µrad/(N m)" in text  # compliance parameters in their own unit

@@ -52,7 +52,32 @@ def statistics_table(report: dict[str, Any]) -> str:
 
 
 def _value(value: float, unit: str) -> str:
+    if unit == "rad/(N m)":  # joint compliance
+        return f"{value * 1e6:+.4f} µrad/(N m)"
     return f"{value * MM:+.4f} mm" if unit == "m" else f"{value * MM:+.4f} mrad"
+
+
+def model_level_section(report: dict[str, Any]) -> str:
+    """The model level and, when chosen by cross-validation, the table of every level."""
+    level = report.get("model_level")
+    if level is None:
+        return ""
+    sel = report.get("model_selection")
+    if sel is None:
+        return f"<h2>Model</h2><p>Model level <b>{html.escape(str(level))}</b> (given, not cross-validated).</p>"
+    rows = []
+    for lv in sel["levels"]:
+        def mm(v: float | None) -> str:
+            return "–" if v is None else f"{v * MM:.4f}"
+        mark = "chosen" if lv["level"] == sel["chosen"] else html.escape(lv.get("note", ""))
+        rows.append([html.escape(lv["level"]), html.escape(lv["description"]), str(lv["parameters"]),
+                     mm(lv["cv_rms"]), mm(lv["cv_se"]), mm(lv["fit_rms"]), mark])
+    text = (f"<p>Level <b>{html.escape(sel['chosen'])}</b>, chosen by {sel['folds']}-fold cross-validation split "
+            f"by pose: the {html.escape(sel['rule'])}.</p>")
+    if not sel.get("calibration_helped", True):
+        text += "<p class='warn'>No model level beats the nominal model in cross-validation.</p>"
+    return "<h2>Model</h2>" + text + _table(["level", "", "parameters", "CV RMS (mm)", "± s.e. (mm)", "fit RMS (mm)",
+                                              ""], rows, numeric_from=2)
 
 
 def parameter_table(report: dict[str, Any]) -> str:
@@ -135,6 +160,7 @@ def render_report(data: ResultData, out: Path | str,
     body += ["<h2>Accuracy</h2>", statistics_table(report), figures.get("summary", "")]
     for slug in ("histograms", "per-pose", "workspace"):
         body.append(figures.get(slug, ""))
+    body.append(model_level_section(report))
     body += ["<h2>Parameters</h2>", parameter_table(report), figures.get("parameters", ""),
              "<h3>Strong correlations</h3>", correlation_table(report),
              "<h2>Identifiability</h2>", identifiability_section(report)]
