@@ -277,7 +277,9 @@ def test_identification_after_the_poses_writes_the_result_dir(tmp_path: Path) ->
     assert row is not None and row.status == "done", row.reason
     out = Path(str(row.result_dir))
     assert {p.name for p in out.iterdir()} == {"cell.urdf", "robot.urdf", "report.json", "errors.csv"}
-    assert row.summary is not None and row.summary["statistics"]["validation"]["after"]["mean"] < 0.15e-3
+    # The realistic Motta cell keeps what no geometric model holds (compliance, reducer errors, warm-up).
+    stats = row.summary["statistics"]["validation"] if row.summary else None
+    assert stats is not None and stats["after"]["mean"] < 0.25 * stats["before"]["mean"]
     last = [m for t, m in emitted if t == "progress"][-1]
     assert last.status == "done" and last.after is not None and last.live_error is not None
     assert last.live_error.mean > 0.5e-3  # the nominal model's error, live

@@ -17,7 +17,7 @@ from calsvc.core.compensation import (
 from calsvc.core.identify import CalibrationResult, IdentifyOptions, calibrate
 from calsvc.core.ik import solve_pose
 from calsvc.core.observations import Observations
-from calsvc.sim.cells import preset
+from calsvc.sim.cells import idealised, preset
 from calsvc.sim.world import World
 from tests.simdata import random_q
 
@@ -144,7 +144,8 @@ def test_to_base_round_trip() -> None:
 def test_compliant_calibration_compensates_the_gravity_deflection() -> None:
     from calsvc.core.compliance import GravityTorques, calibrate_compliant, deflection_function
 
-    world = World(preset("kr240", seed=1))
+    # Deflection compensation on a cell whose only non-geometric error is compliance.
+    world = World(idealised(preset("kr240", seed=1), keep=("compliance", "repeatability", "encoder_resolution")))
     rng = np.random.default_rng(2)
     enc, pos = [], []
     for qi in random_q(world.nominal, 100, rng, 0.15):

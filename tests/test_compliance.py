@@ -10,7 +10,7 @@ from calsvc.core.compliance import COMPLIANCE_UNIT, CompliantErrorModel, Gravity
 from calsvc.core.errormodel import ErrorModel
 from calsvc.core.identify import IdentifyOptions, calibrate
 from calsvc.core.observations import Observations
-from calsvc.sim.cells import preset
+from calsvc.sim.cells import idealised, preset
 from calsvc.sim.world import World
 from tests.simdata import Truth, random_q
 
@@ -60,7 +60,8 @@ def test_zero_compliance_is_the_geometric_model() -> None:
 
 
 def test_compliance_identified_with_the_geometry() -> None:
-    world = World(preset("kr240", seed=3))
+    # The compliance model on a cell whose only non-geometric error is compliance.
+    world = World(idealised(preset("kr240", seed=3), keep=("compliance", "repeatability", "encoder_resolution")))
     rng = np.random.default_rng(5)
 
     def collect(n: int) -> tuple[Observations, np.ndarray]:

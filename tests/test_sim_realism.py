@@ -71,7 +71,7 @@ def test_warm_arm_grows_every_link_by_alpha_times_the_temperature_rise() -> None
 def test_instrument_scale_and_distortion_are_fixed_systematic_errors() -> None:
     cfg = _config()
     noise = cfg.instruments["romer"].noise
-    noise.sigma, noise.scale_ppm = 0.0, 50.0
+    noise.sigma, noise.scale_ppm, noise.distortion = 0.0, 50.0, 0.0  # the preset's own distortion off
     world = World(cfg)
     p = np.array([1.0, -0.5, 0.4])
     np.testing.assert_allclose(world.systematic_reading("romer", p), (1 + 50e-6) * p)

@@ -138,3 +138,29 @@ def datasheet(name: str) -> dict[str, Any]:
     if name not in DATASHEETS:
         raise KeyError(f"no data sheet for cell preset {name!r}; presets: {', '.join(names())}")
     return dict(DATASHEETS[name])
+
+
+UNMODELLED = ("compliance", "cyclic_1x", "cyclic_2x", "backlash", "thermal_expansion", "repeatability",
+              "encoder_resolution")
+"""Error terms no geometric model holds (the instrument's scale and distortion are the others)."""
+
+
+def idealised(config: WorldConfig, keep: tuple[str, ...] = ()) -> WorldConfig:
+    """The cell with only its geometric errors and random instrument noise (plus the terms in ``keep``).
+
+    For testing one model on a world that has exactly what it models (e.g. a compliance
+    identification with ``keep=("compliance",)``); the presets themselves stay realistic.
+    """
+    unknown = set(keep) - set(UNMODELLED) - {"scale_ppm", "distortion"}
+    if unknown:
+        raise KeyError(f"not an unmodelled term: {', '.join(sorted(unknown))}")
+    out = config.model_copy(deep=True)
+    for name in UNMODELLED:
+        if name not in keep:
+            setattr(out.errors, name, 0.0)
+    for spec in out.instruments.values():
+        if "scale_ppm" not in keep:
+            spec.noise.scale_ppm = 0.0
+        if "distortion" not in keep:
+            spec.noise.distortion = 0.0
+    return out
