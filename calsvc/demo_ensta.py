@@ -13,10 +13,16 @@ Line of sight: the emulator hides a sphere the robot's links cover, the driver (
 ``full_pose``: the rigid body (solved by the cameras from the spheres; its frame is sphere m1's)
 is measured instead, position and orientation, and identification runs on full poses.
 
-The floor: in simulation the world's truth is known, so the demo also fits the world's own
-generating parameterisation (started at the truth, every parameter free) to the same calibration
-data and evaluates it on the same validation measurements. That is the best any calibrator can do
-on these measurements; the truth itself shows the pure camera noise.
+The geometric floor: in simulation the world's truth is known, so the demo also fits the world's
+own geometric parameterisation (started at the truth, every placement parameter free) to the same
+calibration data and evaluates it on the same validation measurements. That is the best any
+geometric calibrator can do on these measurements. The cell also has what no geometric model
+holds (reducer cyclic errors, compliance, warm-up, the camera's volume distortion): the geometric
+truth itself is off the measurements by those, and the floor fit cannot remove them either.
+
+The headline is measured, as in the slides: after identification the robot is moved to fresh
+configurations' targets with the compensated model and the cameras measure where it went
+(``verified``).
 """
 
 from __future__ import annotations
@@ -206,7 +212,7 @@ def angle_errors(poses: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
 # --- the run -------------------------------------------------------------------------------------
 def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None, validation: int = 50,
         state_dir: Path | None = None, as_json: bool = False, full_pose: bool = False,
-        repeats: int = 1) -> dict[str, Any]:
+        repeats: int = 1, verify: int = VERIFY_TARGETS) -> dict[str, Any]:
     import zenoh
 
     from calsvc.bus import keys
@@ -227,8 +233,8 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
     _require_plugins(cell)
     state = Path(state_dir) if state_dir is not None else Path(tempfile.mkdtemp(prefix=f"calsvc-{cell}-"))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    if n_cal < 1 or validation < 1 or repeats < 1:
-        raise DemoError("the calibration and validation pose counts and the repeats must be at least 1")
+    if n_cal < 1 or validation < 1 or repeats < 1 or verify < 1:
+        raise DemoError("the calibration, validation and verification counts and the repeats must be at least 1")
     try:
         config = parse_config(ensta_config(cell, state, endpoint, seed, full_pose, repeats), "demo configuration")
     except ConfigError as exc:
@@ -248,13 +254,13 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
             # Fresh random configurations; their targets are the nominal model's m1 positions there.
             request = CampaignStart(calibration=[RandomPlan(count=n_cal, seed=seed)],
                                     validation=[RandomPlan(count=validation, seed=seed + 1000)],
-                                    verification=[RandomPlan(count=VERIFY_TARGETS, seed=seed + 2000)],
+                                    verification=[RandomPlan(count=verify, seed=seed + 2000)],
                                     seed=seed, name=f"demo {cell}")
             try:
                 info = call(session, keys.key(cell, keys.CAMPAIGN_START), request, CampaignInfo, timeout=60.0)
                 what = "rigid-body poses" if full_pose else "poses x 7 spheres"
                 say(f"campaign {info.id}: {n_cal} random calibration + {validation} validation {what}, "
-                    f"{VERIFY_TARGETS} verification targets x nominal + compensated")
+                    f"{verify} verification targets x nominal + compensated")
                 final = watch(session, cell, info.id, as_json=False, quiet=as_json, until_paused=True)
                 results = call(session, keys.key(cell, keys.CAMPAIGN_RESULTS),
                                ResultsRequest(campaign=info.id, observations=True), CampaignResults, timeout=60.0)
@@ -355,7 +361,7 @@ def table(out: dict[str, Any]) -> str:
     configs = f"{o['configurations']['calibration']} of {o['configurations']['planned']}"
     w(f"{'Measurements configurations':34s} {s['configurations']:>22d} {configs:>20s}\n")
     w(f"{'Initial accuracy (mm)':34s} {s['initial_mm']:>22.1f} {o['initial_mm']:>20.3f}\n")
-    w(f"{'(Best) final accuracy (mm)':34s} {s['final_mm']:>22.1f} {o['final_mm']:>20.3f}\n")
+    w(f"{'(Best) final accuracy, model (mm)':34s} {s['final_mm']:>22.1f} {o['final_mm']:>20.3f}\n")
     w(f"{'Improvement rate':34s} {s['improvement']:>21.1f}% {o['improvement']:>19.1f}%\n")
     w("\nmean positioning error per sphere on the validation poses (mm)\n")
     w(f"{'sphere':8s} {'rows':>5s} {'before':>9s} {'after':>9s}\n")
@@ -370,10 +376,10 @@ def table(out: dict[str, Any]) -> str:
     else:
         w(f"spheres seen per calibration pose: mean {sp['mean']:.1f}, min {sp['min']}, max {sp['max']} "
           f"(occluded ones are missing); {o['configurations']['skipped']} poses skipped (none in sight)\n")
-    w("\nthe floor (simulation only: the world's truth is known)\n")
-    w(f"  fit of the world's generating model ({f['floor_parameters']} parameters, from the truth) on the same "
+    w("\nthe geometric floor (simulation only: the world's truth is known)\n")
+    w(f"  fit of the world's geometric model ({f['floor_parameters']} parameters, from the truth) on the same "
       f"data: {f['floor_fit']['mean'] * 1e3:.4f} mm mean on the validation measurements\n")
-    w(f"  the truth itself (pure camera noise of the averaged measurements): {f['truth']['mean'] * 1e3:.4f} mm "
+    w(f"  the geometric truth itself (camera noise + what no geometric model holds): {f['truth']['mean'] * 1e3:.4f} mm "
       f"(expected for {f['frame_sigma'] * 1e3:g} mm per frame over {f['samples_per_measurement']} frames: "
       f"{f['expected_noise_mean'] * 1e3:.4f} mm)\n")
     w(f"  ours: {o['final_mm']:.4f} mm = {o['validation']['mean'] / f['floor_fit']['mean']:.2f} x the floor; "

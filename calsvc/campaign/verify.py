@@ -54,6 +54,8 @@ COMPENSATED: Final = "verification"
 SETS = (NOMINAL, COMPENSATED)
 PLAN_DOC = "verification-plan"
 VERIFICATION_JSON = "verification.json"
+COMPENSATION_TOLERANCE = 1e-6
+"""m: a compensated target predicted to miss by more than this is skipped, not sent."""
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -150,6 +152,14 @@ def prepare(runner: Runner, cal: Calibrated) -> None:
             "poses": [{"pose": p.idx, "target": list(targets[p.idx]), "q_nominal": list(p.q),
                        "q_compensated": list(updates[p.idx]), **n} for p, n in zip(todo, notes, strict=True)]}
     journal.update_targets(cid, updates, body)
+    # A target the calibrated model cannot reach within the cell's limits is not sent.
+    for p, n in zip(todo, notes, strict=True):
+        if not n["converged"] and n["residual"] > COMPENSATION_TOLERANCE:
+            reason = (f"compensation: no solution within the cell's limits on the identified model "
+                      f"(closest {n['residual'] * 1e3:.3f} mm)")
+            event = {"pose": p.idx, "set": p.set, "region": p.region, "status": "skipped", "reason": reason,
+                     "q_target": list(updates[p.idx])}
+            journal.skip_pose(cid, p.idx, reason, event, 0)
 
 
 # --- the phase ------------------------------------------------------------------------------------
