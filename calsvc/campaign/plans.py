@@ -90,6 +90,7 @@ class CartesianPlan(_Spec):
     kind: Literal["cartesian"] = "cartesian"
     targets: list[list[float]] | None = Field(default=None, max_length=100000,
                                               description="rows x,y,z or x,y,z,qx,qy,qz,qw")
+    regions: list[str] | None = Field(default=None, description="a region label per inline target")
     path: str | None = None
     seed: int = 0
 
@@ -97,6 +98,8 @@ class CartesianPlan(_Spec):
     def _one_source(self) -> CartesianPlan:
         if (self.targets is None) == (self.path is None):
             raise ValueError("give targets or path")
+        if self.regions is not None and (self.targets is None or len(self.regions) != len(self.targets)):
+            raise ValueError("regions: one label per target")
         for i, row in enumerate(self.targets or []):
             if len(row) not in (3, 7) or not all(np.isfinite(row)):
                 raise ValueError(f"targets[{i}]: need 3 (x,y,z) or 7 (x,y,z,qx,qy,qz,qw) finite numbers")
@@ -344,9 +347,10 @@ def _from_file(path: Path, safety: Safety, default_set: PoseSet) -> Iterator[Pla
 
 def _cartesian(spec: CartesianPlan, safety: Safety, pose_set: PoseSet) -> Iterator[PlannedPose]:
     if spec.targets is not None:
-        rows, regions = [list(map(float, r)) for r in spec.targets], ["cartesian"] * len(spec.targets)
+        rows = [list(map(float, r)) for r in spec.targets]
+        regions = spec.regions or ["cartesian"] * len(spec.targets)
     else:
-        rows, regions = _read_targets(Path(str(spec.path)))
+        rows, regions = read_targets(Path(str(spec.path)))
     if not rows:
         raise PlanError("cartesian plan: no targets")
     full = [len(r) == 7 for r in rows]
@@ -357,7 +361,7 @@ def _cartesian(spec: CartesianPlan, safety: Safety, pose_set: PoseSet) -> Iterat
     yield from _solve(safety, pts, spec.seed, regions, pose_set, rotations=rots)
 
 
-def _read_targets(path: Path) -> tuple[list[list[float]], list[str]]:
+def read_targets(path: Path) -> tuple[list[list[float]], list[str]]:
     try:
         text = path.read_text()
     except OSError as exc:

@@ -46,6 +46,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     start.add_argument("--validation", type=int, default=30, help="fresh random validation poses (0: none)")
     start.add_argument("--seed", type=int, default=0)
     start.add_argument("--no-identify", action="store_true", help="only measure")
+    start.add_argument("--verify", type=int, default=0, metavar="N",
+                       help="after identification: N fresh random targets moved to with the nominal model and with "
+                       "the compensation, measured (the measured 'after')")
+    start.add_argument("--targets", type=Path, metavar="FILE",
+                       help="verification targets: CSV x,y,z[,qx,qy,qz,qw][,region] (m, robot base frame)")
+    start.add_argument("--iso9283", type=int, nargs="?", const=30, default=None, metavar="CYCLES",
+                       help="verification: the ISO 9283 pose test (largest cube, P1..P5, 30 cycles), before and after")
     start.add_argument("--watch", action="store_true", help="then watch it to the end")
     start.set_defaults(func=run_start)
     for verb, helptext in (("watch", "live progress and error figures"), ("pause", "pause at the next pose"),
@@ -258,7 +265,7 @@ def run_status(args: argparse.Namespace) -> int:
 # --- campaign -----------------------------------------------------------------------------------
 def start_request(args: argparse.Namespace) -> Any:
     from calsvc.bus.messages import CampaignStart
-    from calsvc.campaign.plans import JointsPlan, MottaPlan, RandomPlan
+    from calsvc.campaign.plans import CartesianPlan, Iso9283Plan, JointsPlan, MottaPlan, RandomPlan
 
     validation: list[Any] = [RandomPlan(count=args.validation, seed=args.seed + 1000)] if args.validation > 0 else []
     if args.plan == "file":
@@ -275,8 +282,29 @@ def start_request(args: argparse.Namespace) -> Any:
         calibration = [RandomPlan(count=args.count, seed=args.seed)]
     else:
         calibration = [MottaPlan(seed=args.seed)]
+    verification: list[Any] = []
+    if args.verify < 0:
+        raise UsageError("--verify: the number of verification targets must be 0 or more")
+    if args.verify:
+        verification.append(RandomPlan(count=args.verify, seed=args.seed + 2000))
+    if args.targets is not None:
+        from calsvc.campaign.plans import PlanError, read_targets
+
+        try:  # read here and send the targets: the daemon may run on another machine
+            rows, regions = read_targets(args.targets)
+        except PlanError as exc:
+            raise UsageError(str(exc)) from None
+        if not rows:
+            raise UsageError(f"{args.targets}: no targets")
+        verification.append(CartesianPlan(targets=rows, regions=regions))
+    if args.iso9283 is not None:
+        if args.iso9283 < 1:
+            raise UsageError("--iso9283: at least one cycle")
+        verification.append(Iso9283Plan(cycles=args.iso9283, seed=args.seed))
+    if verification and args.no_identify:
+        raise UsageError("--verify, --targets and --iso9283 run after identification: drop --no-identify")
     return CampaignStart(calibration=calibration, validation=validation, seed=args.seed,
-                         identify=not args.no_identify)
+                         identify=not args.no_identify, verification=verification)
 
 
 def read_pose_file(path: Path) -> dict[str, list[list[float]]]:
