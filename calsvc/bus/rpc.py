@@ -68,6 +68,8 @@ def parse_request(payload: bytes, model: type[Req]) -> Req:
         first = exc.errors()[0]
         if first["type"] == "json_invalid":
             why = str(first["msg"]).removeprefix("Invalid JSON: ")
+            if why.startswith("recursion limit exceeded"):
+                raise RequestError("bad_request", f"the payload is nested too deep for a request ({why})") from None
             raise RequestError("bad_request", f"the payload is not JSON: {why}") from None
         if first["type"] == "model_type" and not first["loc"]:
             raise RequestError("bad_request", "the payload must be a JSON object") from None

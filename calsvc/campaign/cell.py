@@ -15,7 +15,7 @@ import numpy as np
 
 from calsvc.bus.messages import CampaignInfo, CampaignStart, DeviceState, ErrorCode, Stats
 from calsvc.campaign.engine import Devices, Emit, Runner
-from calsvc.campaign.journal import CampaignRow, Journal, JournalWriteError
+from calsvc.campaign.journal import ACTIVE, CampaignRow, Journal, JournalWriteError
 from calsvc.campaign.plans import FilePlan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model
@@ -133,6 +133,9 @@ class CellRuntime:
                 raise CellError("unavailable", self.error)
             return
         with devices.lock:
+            if self.config.sim is not None:  # an in-process emulator that stopped is started again
+                for emu_name, emulator in zip(self.config.sim.emulators, self.emulators, strict=False):
+                    self._addresses[emu_name] = emulator.start()
             for device in (devices.robot, *devices.instruments.values()):
                 try:
                     device.close()
@@ -267,7 +270,7 @@ class CellRuntime:
         with self.lock:
             if self.devices is None and not self.connect():
                 raise CellError("unavailable", f"cell {self.name} has no working devices: {self.error}")
-            if self.runner is not None and self.runner.alive:
+            if self.runner is not None and self.runner.alive and self.runner.status in ACTIVE:
                 raise CellError("conflict", f"campaign {self.runner.campaign} is {self.runner.status}; "
                                 "abort it or wait for it to finish")
             assert self.devices is not None

@@ -406,12 +406,9 @@ class Runner:
         self._progress(pose, *self.pose_times[-1])
         return True
 
-    def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        """One device call, with the cell's deadline (DeviceHung past it); a link failure is remembered
-        against the device, so that its status shows it until a call succeeds again."""
-        owner = getattr(fn, "__self__", None)
-        name = "robot" if owner is self.devices.robot else next(
-            (n for n, i in self.devices.instruments.items() if i is owner), "device")
+    def _call(self, name: str, fn: Callable[..., Any], *args: Any) -> Any:
+        """One call to device ``name``, with the cell's deadline (DeviceHung past it); a link failure is
+        remembered against the device, so that its status shows it until a call succeeds again."""
         try:
             result = self._caller.call(self.config.measure.device_timeout, fn, *args)
         except (DeviceHung, NotConnected, DeviceFault, ProtocolError) as exc:
@@ -442,7 +439,7 @@ class Runner:
             try:
                 self._reseed(pose.idx, 0)
                 self.moves += 1
-                timing.call(self._call, robot.move_joints, q)
+                timing.call(self._call, "robot", robot.move_joints, q)
             finally:
                 with self._cond:
                     self._starting = False
@@ -451,10 +448,11 @@ class Runner:
         if cfg.settle_delay and self._halt.wait(cfg.settle_delay):
             raise Interrupted()
         with self.devices.lock:
-            q_controller = np.asarray(timing.call(self._call, robot.read_joints), dtype=float)
+            q_controller = np.asarray(timing.call(self._call, "robot", robot.read_joints), dtype=float)
             q_read = q_controller
-            for sensor in self.joint_sensors.values():
-                q_read = merge_joints(q_read, sensor.joint_indices, timing.call(self._call, sensor.read_joints))
+            for sname, sensor in self.joint_sensors.items():
+                q_read = merge_joints(q_read, sensor.joint_indices,
+                                      timing.call(self._call, sname, sensor.read_joints))
             self._q_controller = q_controller
             markers = list(self.config.markers)
             reason = ""
@@ -463,7 +461,7 @@ class Runner:
                 for rep in range(cfg.repeats):
                     self._reseed(pose.idx, 1 + round_ * cfg.repeats + rep)
                     for name, inst in self.marker_instruments.items():
-                        for m in self._measure(inst, markers, timing):
+                        for m in self._measure(name, inst, markers, timing):
                             if m.marker in self.config.markers:
                                 samples.setdefault((name, m.marker), []).append(m)
                 rows, reason = self._average(samples, q_read, last=round_ == cfg.remeasure)
@@ -485,21 +483,21 @@ class Runner:
             chunk = max(0.0, min(SETTLE_CHUNK, deadline - time.monotonic()))
             try:
                 with self.devices.lock:
-                    timing.call(self._call, robot.wait_settled, chunk)
+                    timing.call(self._call, "robot", robot.wait_settled, chunk)
                 return
             except DeviceTimeout:
                 if time.monotonic() >= deadline:
                     raise DeviceTimeout(f"robot still moving after {self.config.measure.settle_timeout:g} s") from None
                 with self.devices.lock:
-                    state = timing.call(self._call, robot.status).state  # a dead link raises here
+                    state = timing.call(self._call, "robot", robot.status).state  # a dead link raises here
                 if state not in ("moving",):
                     raise DeviceFault(f"robot did not settle and reports {state!r}") from None
 
-    def _measure(self, inst: Instrument, markers: list[str], timing: Timing) -> list[Any]:
+    def _measure(self, name: str, inst: Instrument, markers: list[str], timing: Timing) -> list[Any]:
         try:
-            result: list[Any] = timing.call(self._call, inst.measure, markers)
+            result: list[Any] = timing.call(self._call, name, inst.measure, markers)
         except NotSupported:
-            result = timing.call(self._call, inst.measure, None)
+            result = timing.call(self._call, name, inst.measure, None)
         return result
 
     def _average(self, samples: dict[tuple[str, str], list[Any]], q: np.ndarray,

@@ -391,11 +391,15 @@ def _export(client: Client, args: argparse.Namespace) -> int:
 
 
 def _export_offline(args: argparse.Namespace) -> int:
-    from calsvc.campaign.journal import Journal, export
+    """Export from a journal file, opened read-only: the file is never written, whatever it holds."""
+    from calsvc.campaign.journal import Journal, JournalCorrupt, JournalError, export
 
     if not args.journal.exists():
         raise UsageError(f"{args.journal}: no such journal")
-    journal = Journal(args.journal)
+    try:
+        journal = Journal(args.journal, readonly=True)
+    except JournalError as exc:
+        raise UsageError(str(exc)) from None
     try:
         rows = journal.campaigns(args.cell)
         if not rows:
@@ -403,7 +407,12 @@ def _export_offline(args: argparse.Namespace) -> int:
         cid = args.campaign or rows[-1].id
         if journal.campaign(cid) is None:
             raise UsageError(f"{args.journal}: no campaign {cid!r}")
+        for pose_set in ("calibration", "validation"):  # every row checked before any file is written
+            journal.observations(cid, pose_set, args.instrument)
         written = export(journal, cid, args.out, args.instrument)
+    except JournalCorrupt as exc:
+        print(f"calsvc campaign: error: {exc}", file=sys.stderr)
+        return 1
     finally:
         journal.close()
     if args.json:
