@@ -117,7 +117,7 @@ def test_non_finite_targets_are_refused_and_never_sent(daemon: Any) -> None:
                                "validation": [], "identify": False})
             with pytest.raises(RpcError) as err:
                 call_raw(session, keys.key("motta", keys.CAMPAIGN_START), body, 10)
-            assert "poses[1]" in str(err.value) and "finite" in str(err.value)
+            assert "poses.1" in str(err.value) and "finite" in str(err.value)
         time.sleep(0.2)
     finally:
         world.move_joints = original
