@@ -14,8 +14,16 @@ $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip setuptools wheel
 
-setup: $(BIN)/activate
+# Editable installs: only a changed pyproject.toml (dependencies, entry points) needs pip again, so a
+# second `make setup` / `make demo` / `make test` starts in a second. `make clean` (or touch a
+# pyproject.toml) forces it.
+STAMP := $(VENV)/.setup-stamp
+
+setup: $(STAMP)
+
+$(STAMP): $(BIN)/activate pyproject.toml protocols/pyproject.toml $(PLUGINS)
 	$(BIN)/pip install -q -e ".[dev]" -e ./protocols $(foreach p,$(PLUGINS),-e "./$(dir $(p))[test]")
+	touch $@
 
 demo: setup
 	$(BIN)/calsvc demo

@@ -231,6 +231,9 @@ def _check_cell(reg: Registry, name: str, cell: CellConfig) -> str | None:
                 reg.get("emulator", emu)
             except PluginLoadError as exc:
                 return f"{_loc(loc + ('sim', 'emulators', emu))}: {exc}"
+        problem = _check_sim_instruments(name, cell)
+        if problem:
+            return problem
     try:
         chain = load_cell_model(cell).chain
     except ValueError as exc:
@@ -246,6 +249,26 @@ def _check_cell(reg: Registry, name: str, cell: CellConfig) -> str | None:
         if lo >= hi or lo * scale < joint.lower - 1e-9 or hi * scale > joint.upper + 1e-9:
             return (f"{where}: [{lo:g}, {hi:g}] must be an interval inside the model's limits "
                     f"[{joint.lower / scale:g}, {joint.upper / scale:g}]")
+    return None
+
+
+def _check_sim_instruments(name: str, cell: CellConfig) -> str | None:
+    """A ``sim`` instrument on the cell's own world must name one of the preset's instruments (caught
+    here rather than as a KeyError when a campaign starts)."""
+    from calsvc.sim.cells import preset
+
+    assert cell.sim is not None
+    world = cell.sim.world or name
+    known = list(preset(cell.sim.preset).instruments)
+    for i, table in enumerate(cell.instruments):
+        if table.get("driver") != "sim" or table.get("world", "default") not in (world, "default"):
+            continue
+        inst = table.get("instrument", "default")
+        if inst not in known:
+            where = _loc(("cells", name, "instruments", i, "instrument"))
+            given = "missing (it defaults to 'default')" if "instrument" not in table else f"{inst!r}"
+            return (f"{where}: {given}: the {cell.sim.preset!r} world has instruments {', '.join(known)}; "
+                    f'add instrument = "{known[0]}"')
     return None
 
 

@@ -116,6 +116,8 @@ class CampaignInfo(_Msg):
     measured: int
     skipped: int
     pending: int
+    skip_reasons: dict[str, int] = Field(default_factory=dict,
+                                         description="why poses were skipped: reason -> count (most frequent first)")
     result_dir: str | None = None
     statistics: dict[str, dict[str, Stats]] | None = Field(
         default=None, description="set -> before/after position-error statistics (m), once identified")

@@ -347,13 +347,18 @@ class CellRuntime:
 
     def info(self, row: CampaignRow) -> CampaignInfo:
         counts = self.journal.counts(row.id)
+        status, reason = row.status, row.reason
+        runner = self.runner
+        if runner is not None and runner.campaign == row.id and runner.alive:
+            status, reason = runner.status, runner.reason  # what the runner holds (a journal it cannot write)
         stats = None
         if row.summary and "statistics" in row.summary:
             stats = {s: {ph: Stats(**v) for ph, v in phases.items()} for s, phases in row.summary["statistics"].items()}
         return CampaignInfo(
-            id=row.id, cell=row.cell, name=str(row.request.get("name", "")), status=row.status,  # type: ignore[arg-type]
-            reason=row.reason, created=row.created, updated=row.updated, total=sum(counts.values()),
+            id=row.id, cell=row.cell, name=str(row.request.get("name", "")), status=status,  # type: ignore[arg-type]
+            reason=reason, created=row.created, updated=row.updated, total=sum(counts.values()),
             measured=counts.get("measured", 0), skipped=counts.get("skipped", 0), pending=counts.get("pending", 0),
+            skip_reasons=self.journal.skip_reasons(row.id) if counts.get("skipped") else {},
             result_dir=row.result_dir, statistics=stats)
 
     # --- the calibrated model -------------------------------------------------------------------

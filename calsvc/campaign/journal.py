@@ -291,6 +291,13 @@ class Journal:
                                     (cid,)).fetchall()
         return {r[0]: int(r[1]) for r in rows}
 
+    def skip_reasons(self, cid: str, limit: int = 10) -> dict[str, int]:
+        """Why poses were skipped: reason -> count, the most frequent first."""
+        with self._lock:
+            rows = self._db.execute("SELECT reason, COUNT(*) AS n FROM poses WHERE campaign=? AND status='skipped' "
+                                    "GROUP BY reason ORDER BY n DESC, reason LIMIT ?", (cid, limit)).fetchall()
+        return {str(r[0])[:300]: int(r[1]) for r in rows}
+
     def record_pose(self, cid: str, idx: int, observations: Sequence[ObservationRow], event: dict[str, Any],
                     attempts: int) -> None:
         """The pose's observations, its 'measured' status and its event: one transaction."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import signal
+import sys
 import threading
 from typing import Any
 
@@ -39,6 +40,13 @@ def _value(raw: str) -> Any:
     return {"true": True, "false": False}.get(raw.lower(), raw)
 
 
+def _port_hint(name: str, options: dict[str, Any]) -> str:
+    port = options.get("port")
+    where = f" (port {port})" if port is not None else ""
+    return f"{where}; choose another with --option {name}.port=N" if name in ("kuka", "leica", "ur", "optitrack") \
+        else ""
+
+
 def run(args: argparse.Namespace) -> int:
     reg = registry()
     cell = args.cell or DEFAULT_CELLS.get(args.devices[0], "motta")
@@ -64,8 +72,13 @@ def run(args: argparse.Namespace) -> int:
                 emulator = cls(world, **options[name])
             except (TypeError, ValueError, KeyError) as exc:
                 raise UsageError(f"emulator {name} on cell {cell}: {exc}") from exc
-            with busy(f"starting the {name} emulator"):
-                address = emulator.start()
+            try:
+                with busy(f"starting the {name} emulator"):
+                    address = emulator.start()
+            except OSError as exc:  # the port is taken, no pty left, ...
+                print(f"calsvc emulate: error: cannot start the {name} emulator: {exc.strerror or exc}"
+                      f"{_port_hint(name, options[name])}", file=sys.stderr)
+                return 1
             running.append(emulator)
             print(f"{name}: {address}", flush=True)
         print(f"cell {cell} (seed {args.seed}); Ctrl-C to stop", flush=True)

@@ -43,8 +43,15 @@ class UsageError(Exception):
     """Bad input: printed as one line, exit status 2."""
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is ONE line on stderr (the command and the problem), exit 2."""
+
+    def error(self, message: str) -> Any:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="calsvc", description="Robot calibration service")
+    parser = OneLineParser(prog="calsvc", description="Robot calibration service")
     parser.add_argument("--version", action="version", version=f"calsvc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
@@ -59,6 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C at any moment, even while the commands are being imported
+        print("calsvc: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
     from calsvc.io.observations import InputError
 
     parser = build_parser()
@@ -68,15 +83,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UsageError, InputError) as exc:
         print(f"calsvc {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return 130
     except Exception as exc:
         from calsvc.bus.rpc import RpcError
 
         if not isinstance(exc, RpcError):
             raise
         print(f"calsvc {args.command}: {exc}", file=sys.stderr)
-        return 1
+        return 2 if exc.code in ("bad_request", "invalid", "not_found") else 1
     return int(code or 0)
 
 

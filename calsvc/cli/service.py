@@ -27,9 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--json", action="store_true", help="log one JSON object per line (for journald/log shippers)")
     p.set_defaults(func=run_serve)
 
-    s = sub.add_parser("schema", help="write the JSON Schemas of every zenoh payload")
-    s.add_argument("--out", type=Path, default=DEFAULT_SCHEMA_DIR)
-    s.add_argument("--json", action="store_true", help="print the list of files written as JSON")
+    s = sub.add_parser("schema", help="the JSON Schemas of every zenoh payload (stdout, or files with --out)")
+    s.add_argument("--out", type=Path, default=None,
+                   help=f"write one NAME.json per payload into this directory (the repository keeps them in "
+                   f"{DEFAULT_SCHEMA_DIR}); default: print them all as one JSON object")
+    s.add_argument("--json", action="store_true", help="with --out: print the list of files written as JSON")
     s.set_defaults(func=run_schema)
 
     st = sub.add_parser("status", help="state of a running daemon's cells")
@@ -70,7 +72,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     d.add_argument("--json", action="store_true", help="print one JSON object")
     d.add_argument("--seed", type=int, default=1, help="world seed (the simulated robot's hidden errors)")
     d.add_argument("--validation", type=int, default=50, help="fresh random validation poses")
-    d.add_argument("--state-dir", type=Path, help="journal and results (default: a new temporary directory)")
+    d.add_argument("--state-dir", type=Path, help="journal and results (default: a new temporary directory, "
+                   "removed at the end unless --keep)")
+    d.add_argument("--keep", action="store_true", help="keep the temporary state dir (journal, results) at the end")
     d.add_argument("--sim", action="store_true", help="motta: use the in-process sim drivers instead of the emulators")
     d.add_argument("--poses", type=int, default=None,
                    help="ENSTA cells: random calibration poses (default: as many as the slides, 90 / 98)")
@@ -149,7 +153,16 @@ def write_schemas(out: Path) -> list[Path]:
 
 
 def run_schema(args: argparse.Namespace) -> int:
-    written = write_schemas(args.out)
+    if args.out is None:
+        from calsvc.bus.messages import SCHEMAS
+
+        print(json.dumps({name: model.model_json_schema() for name, model in SCHEMAS.items()}, indent=2,
+                         sort_keys=True))
+        return 0
+    try:
+        written = write_schemas(args.out)
+    except OSError as exc:
+        raise UsageError(f"{args.out}: cannot write the schemas: {exc.strerror or exc}") from None
     if args.json:
         print(json.dumps([str(p) for p in written]))
     else:
@@ -190,12 +203,19 @@ class Client:
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise UsageError(f"cannot open the zenoh session: {first}") from None
         self.timeout = args.timeout
+        if args.cell is not None:
+            cells = self.cells()
+            if args.cell not in cells:
+                self.close()
+                raise UsageError(f"no cell {args.cell!r} answers" + (f" (cells: {', '.join(cells)})" if cells else
+                                 " (no calsvc daemon answers: is `calsvc serve` running? check --connect)"))
         self.cell = args.cell or self._only_cell()
 
     def _only_cell(self) -> str:
         cells = self.cells()
         if len(cells) == 1:
             return cells[0]
+        self.close()
         if not cells:
             raise UsageError("no calsvc daemon answers (is `calsvc serve` running? check --connect)")
         raise UsageError(f"several cells are alive ({', '.join(cells)}): choose one with --cell")
@@ -219,14 +239,20 @@ class Client:
         try:
             return call(self.session, keys.key(self.cell, suffix), request, reply_model, timeout or self.timeout)
         except RpcError as exc:
-            raise CommandFailed(str(exc)) from None
+            raise CommandFailed(str(exc), exc.code) from None
 
     def close(self) -> None:
         self.session.close()  # type: ignore[no-untyped-call]
 
 
+BAD_INPUT_CODES = ("bad_request", "invalid", "not_found")
+"""Error replies that mean the request was wrong (exit 2), not that something failed (exit 1)."""
+
+
 class CommandFailed(Exception):
-    pass
+    def __init__(self, message: str, code: str = "failed") -> None:
+        super().__init__(message)
+        self.code = code
 
 
 def _with_client(args: argparse.Namespace, fn: Any) -> int:
@@ -234,8 +260,8 @@ def _with_client(args: argparse.Namespace, fn: Any) -> int:
     try:
         return int(fn(client) or 0)
     except CommandFailed as exc:
-        print(f"calsvc: error: {exc}", file=sys.stderr)
-        return 1
+        print(f"calsvc {args.command}: error: {exc}", file=sys.stderr)
+        return 2 if exc.code in BAD_INPUT_CODES else 1
     finally:
         client.close()
 
@@ -251,18 +277,31 @@ def run_status(args: argparse.Namespace) -> int:
 
     def go(client: Client) -> int:
         state = client.call(keys.STATUS, None, CellState)
+        faulty = state.state == "fault" or any(d.state in ("fault", "error", "disconnected") for d in state.devices)
         if args.json:
             _print_json(state)
-            return 0
+            return 1 if faulty else 0
         print(f"cell {state.cell}: {state.state}" + (f" ({state.message})" if state.message else ""))
         if state.campaign:
-            print(f"  campaign {state.campaign}")
+            from calsvc.bus.messages import CampaignInfo, CampaignRef
+
+            info = client.call(keys.CAMPAIGN_STATUS, CampaignRef(campaign=state.campaign), CampaignInfo)
+            print(f"  campaign {info.id}: {info.status}, {info.measured}/{info.total} measured, {info.skipped} "
+                  f"skipped" + (f" ({info.reason})" if info.reason else ""))
+            if info.status == "paused":
+                print(f"    waiting for `calsvc campaign resume {info.id}`")
+            _print_skips(info)
         print(f"  calibration in use: {state.calibrated or 'none (nominal model)'}")
         for d in state.devices:
             print(f"  {d.kind:10s} {d.name:12s} {d.driver:10s} {d.state}" + (f" {d.message}" if d.message else ""))
-        return 0
+        return 1 if faulty else 0
 
     return _with_client(args, go)
+
+
+def _print_skips(info: Any, indent: str = "    ") -> None:
+    for reason, n in info.skip_reasons.items():
+        print(f"{indent}skipped {n}: {reason}")
 
 
 # --- campaign -----------------------------------------------------------------------------------
@@ -270,6 +309,12 @@ def start_request(args: argparse.Namespace) -> Any:
     from calsvc.bus.messages import CampaignStart
     from calsvc.campaign.plans import JointsPlan, MottaPlan, RandomPlan
 
+    if not 1 <= args.count <= 100000:
+        raise UsageError(f"--count {args.count}: the random plan needs 1 to 100000 poses")
+    if not 0 <= args.validation <= 100000:
+        raise UsageError(f"--validation {args.validation}: 0 (none) to 100000 poses")
+    if not 0 <= args.seed <= 2**63 - 1001:
+        raise UsageError(f"--seed {args.seed}: 0 to 2**63 - 1001")
     validation: list[Any] = [RandomPlan(count=args.validation, seed=args.seed + 1000)] if args.validation > 0 else []
     if args.plan == "file":
         if args.poses is None:
@@ -348,7 +393,9 @@ def run_verb(args: argparse.Namespace) -> int:
                     after = ""
                     if c.statistics and "validation" in c.statistics:
                         after = f" validation after {c.statistics['validation']['after'].mean * 1e3:.3f} mm mean"
-                    print(f"{c.id:24s} {c.status:11s} {c.measured}/{c.total} measured, {c.skipped} skipped{after}")
+                    print(f"{c.id:24s} {c.status:11s} {c.measured}/{c.total} measured, {c.skipped} skipped{after}"
+                          + (f" ({c.reason})" if c.reason else ""))
+                    _print_skips(c)
             return 0
         if args.verb == "watch":
             ref = client.call(keys.CAMPAIGN_STATUS, CampaignRef(campaign=args.campaign), CampaignInfo)
@@ -453,7 +500,7 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
             changed.set()
 
     sub = session.declare_subscriber(keys.key(cell, keys.PROGRESS), on_progress)
-    console = Console(stderr=as_json or quiet)
+    console = Console(stderr=as_json or quiet, soft_wrap=True)  # a pipe gets whole lines, never wrapped
 
     def status() -> CampaignInfo:
         return call(session, keys.key(cell, keys.CAMPAIGN_STATUS), CampaignRef(campaign=campaign), CampaignInfo,
@@ -465,6 +512,8 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
                       TextColumn("{task.fields[figures]}"), TimeElapsedColumn(), console=console,
                       disable=as_json or quiet) as bar:
             task = bar.add_task(campaign, total=info.total, completed=info.measured + info.skipped, figures="")
+            plain = not as_json and not quiet and not console.is_terminal  # a pipe: one line per state change
+            shown = ""
             while info.status not in FINAL and not (until_paused and info.status == "paused"):
                 changed.wait(1.0)
                 changed.clear()
@@ -479,6 +528,10 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
                     info = status()
                     if info.status == "paused" and not as_json:
                         bar.update(task, description=f"{campaign} paused: {info.reason}")
+                if plain and msgs and f"{msgs[-1].status} {msgs[-1].reason}" != shown:
+                    shown = f"{msgs[-1].status} {msgs[-1].reason}"
+                    print(f"{campaign} {msgs[-1].status} {msgs[-1].done}/{msgs[-1].total}"
+                          + (f" ({msgs[-1].reason})" if msgs[-1].reason else ""), flush=True)
         if as_json and (not printed or printed[-1] != info.status):  # ended before any publication came
             after = {s: ph["after"] for s, ph in info.statistics.items()} if info.statistics else None
             print(ProgressMsg(campaign=info.id, status=info.status, reason=info.reason, total=info.total,
@@ -495,10 +548,11 @@ def _figures(msg: Any) -> str:
     parts = []  # mean/max position error
     if msg.live_error is not None:
         e = msg.live_error
-        parts.append(f"nominal {e.mean * 1e3:.3f}/{e.max * 1e3:.2f} mm")
+        parts.append(f"nominal-model error mean/max {e.mean * 1e3:.3f}/{e.max * 1e3:.2f} mm")
     if msg.after:
-        st = msg.after.get("validation") or next(iter(msg.after.values()))
-        parts.append(f"after {st.mean * 1e3:.3f}/{st.max * 1e3:.2f} mm")
+        name = "validation" if "validation" in msg.after else next(iter(msg.after))
+        st = msg.after[name]
+        parts.append(f"after ({name}) {st.mean * 1e3:.3f}/{st.max * 1e3:.2f} mm")
     if msg.skipped:
         parts.append(f"{msg.skipped} skipped")
     return "  ".join(parts)
@@ -508,7 +562,10 @@ def print_summary(info: Any, console: Any) -> None:
     from rich.table import Table
 
     console.print(f"campaign {info.id}: {info.status}" + (f" ({info.reason})" if info.reason else "")
-                  + f"; {info.measured} measured, {info.skipped} skipped of {info.total}")
+                  + f"; {info.measured} measured, {info.skipped} skipped of {info.total}", markup=False,
+                  highlight=False)
+    for reason, n in info.skip_reasons.items():
+        console.print(f"  skipped {n}: {reason}", markup=False, highlight=False)
     if info.statistics:
         table = Table(title="position error (mm)")
         for col in ("set", "", "mean", "RMS", "max", "std", "n"):
@@ -520,13 +577,30 @@ def print_summary(info: Any, console: Any) -> None:
                               str(st.count))
         console.print(table)
     if info.result_dir:
-        console.print(f"results: {info.result_dir}")
+        console.print(f"results: {info.result_dir}", markup=False, highlight=False)
 
 
 # --- demo ---------------------------------------------------------------------------------------
 def run_demo(args: argparse.Namespace) -> int:
-    if args.faults is not None:
-        return _run_fault_demo(args)
+    """The demos; a temporary state dir is removed at the end (also on Ctrl-C) unless --keep."""
+    import shutil
+    import tempfile
+
+    temporary = args.state_dir is None
+    if temporary:
+        args.state_dir = Path(tempfile.mkdtemp(prefix=f"calsvc-demo-{args.cell}-"))
+    try:
+        return _run_fault_demo(args) if args.faults is not None else _run_demo(args)
+    finally:
+        if temporary:
+            if args.keep:
+                print(f"state dir kept: {args.state_dir}", file=sys.stderr)
+            else:
+                shutil.rmtree(args.state_dir, ignore_errors=True)
+                print(f"removed the temporary state dir {args.state_dir} (--keep keeps it)", file=sys.stderr)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
     from calsvc.demo import DemoError, run
 
     try:

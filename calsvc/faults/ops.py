@@ -176,8 +176,9 @@ def pause_resume_races(workdir: Path, races: int, window: float = 0.01, poses: i
             for t in threads:
                 t.join()
             status = cell.info(info.id)
-            if runner.paused != (runner.status == "paused") or status.status != runner.status:
-                disagree += 1
+            row = cell.daemon.journal.campaign(info.id) if cell.daemon.journal is not None else None
+            if runner.paused != (runner.status == "paused") or row is None or row.status != runner.status:
+                disagree += 1  # the gate, the runner's status and the journal's must agree
             if status.status == "paused":
                 ended_paused += 1
                 before = cell.moves[0]
