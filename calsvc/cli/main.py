@@ -72,6 +72,13 @@ class UsageError(Exception):
     """Bad input: printed as one line, exit status 2."""
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is ONE line on stderr (the command and the problem), exit 2."""
+
+    def error(self, message: str) -> Any:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
     """Descriptions keep their layout; an option's help ends with its default unless it names one already."""
 
@@ -115,8 +122,7 @@ def _chosen(argv: Sequence[str]) -> str | None:
 
 def build_parser(argv: Sequence[str] | None = None, everything: bool = False) -> argparse.ArgumentParser:
     """The parser; only the module of the command in ``argv`` is imported (all of them with ``everything``)."""
-    parser = argparse.ArgumentParser(prog="calsvc", description="Robot calibration service",
-                                     formatter_class=HelpFormatter)
+    parser = OneLineParser(prog="calsvc", description="Robot calibration service", formatter_class=HelpFormatter)
     parser.add_argument("--version", action="version", version=f"calsvc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     chosen = _chosen(sys.argv[1:] if argv is None else argv)
@@ -138,9 +144,18 @@ def build_parser(argv: Sequence[str] | None = None, everything: bool = False) ->
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C at any moment, even while the commands are being imported
+        print("calsvc: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    from calsvc.io.observations import InputError
+
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    from calsvc.io.observations import InputError
 
     if not hasattr(args, "func"):
         # The command's module could not be imported (an optional part not installed).
@@ -151,15 +166,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UsageError, InputError) as exc:
         print(f"calsvc {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return 130
     except Exception as exc:
         from calsvc.bus.rpc import RpcError
 
         if not isinstance(exc, RpcError):
             raise
         print(f"calsvc {args.command}: {exc}", file=sys.stderr)
-        return 1
+        return 2 if exc.code in ("bad_request", "invalid", "not_found") else 1
     return int(code or 0)
 
 
