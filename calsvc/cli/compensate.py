@@ -1,10 +1,9 @@
 """``calsvc compensate``: corrected joint targets or filtered Cartesian targets from a calibrated model.
 
 Input: a ``calsvc identify`` result directory (robot.urdf + report.json) and a CSV of desired tool
-targets with columns ``x,y,z`` (metres) and optionally ``qx,qy,qz,qw`` (orientation), ``id``, and
-``q1..qN`` (a joint seed per target, radians: the configuration to stay in). Output: a CSV with
-``id``, the joint targets ``q1..qN``, the Cartesian target to send (``x,y,z[,qx,qy,qz,qw]``), the
-predicted remaining position error ``residual`` (m) and ``converged``.
+targets. Output: a CSV with ``id``, the joint targets ``q1..qN``, the Cartesian target to send
+(``x,y,z[,qx,qy,qz,qw]``), the predicted remaining position error ``residual`` (m) and
+``converged``. All targets are solved at once (:mod:`calsvc.core.ik`).
 """
 
 from __future__ import annotations
@@ -13,35 +12,54 @@ import argparse
 import csv
 import json
 import math
+import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from calsvc import robots
 from calsvc.cli.main import UsageError
-from calsvc.core import se3
-from calsvc.core.chain import SerialChain
-from calsvc.core.compensation import CompensationModel, corrected_joints, filtered_targets, to_base
-from calsvc.core.urdf import UrdfError, chain_from_urdf
 from calsvc.io.observations import InputError
+from calsvc.io.units import UNITS_HELP
 
+if TYPE_CHECKING:
+    from calsvc.core.chain import SerialChain
+    from calsvc.core.compensation import CompensationModel
+
+DESCRIPTION = """Corrected joint targets (--mode joints) or filtered Cartesian targets (--mode filtered) that make the
+real robot, as identified, reach the desired tool positions / poses.
+
+Targets CSV, one target per row:
+  x,y,z           desired tool position, metres (or --units mm), in --frame
+  qx,qy,qz,qw     optional desired orientation (unit quaternion); without it orientation is free
+  id              optional target name, copied to the output
+  q1..qN          optional joint seed per target (or columns named by the robot's joint names):
+                  the configuration to stay in, radians (prismatic: metres), or --units deg.
+                  Without seeds the solver picks a configuration (from the middle of the joint
+                  ranges first) and says so.
+Output CSV: id,q1..qN,x,y,z[,qx,qy,qz,qw],residual,converged (metres, radians).
+The predicted accuracy printed is the identified model's own error on its validation poses
+(report.json), not just the IK residual.
+"""
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("compensate", help="corrected joint / filtered Cartesian targets from a calibrated model")
+    p = sub.add_parser("compensate", help="corrected joint / filtered Cartesian targets from a calibrated model",
+                       description=DESCRIPTION)
     p.add_argument("--model", type=Path, required=True, help="a `calsvc identify --out` result directory")
     p.add_argument("--targets", type=Path, required=True, help="CSV: x,y,z[,qx,qy,qz,qw][,id][,q1..qN seeds]")
+    p.add_argument("--units", help=UNITS_HELP)
     p.add_argument("--out", type=Path, required=True, help="output CSV")
     p.add_argument("--mode", choices=["joints", "filtered"], default="joints",
                    help="joints: IK on the calibrated model; filtered: poses for a controller using its nominal "
-                        "model (default: joints)")
+                        "model")
     p.add_argument("--frame", choices=["base", "measurement"], default="base",
-                   help="frame of the targets: the robot base or the instrument (default: base)")
+                   help="frame of the targets: the robot base or the instrument")
     p.add_argument("--marker", help="the identified marker that is the tool point (default: the only one)")
     p.add_argument("--tcp", metavar="X,Y,Z", help="tool point in the tip frame (m) instead of a marker")
     p.add_argument("--nominal-robot", help="the controller's nominal model (default: the identify source)")
     p.add_argument("--controller-tcp", metavar="X,Y,Z",
                    help="with --mode filtered: the TCP the controller uses, tip frame (m); default: the identified one")
+    p.add_argument("--json", action="store_true", help="print the summary (counts, residuals, accuracy) as JSON")
     p.set_defaults(func=run_compensate)
 
 
@@ -55,13 +73,16 @@ def parse_vector(text: str, n: int, option: str) -> np.ndarray:
     return np.array(values)
 
 
-def read_numeric_csv(path: Path, required: list[str], text_columns: tuple[str, ...] = ()) -> tuple[
-        list[str], list[dict[str, Any]]]:
-    """Header and rows of a CSV; numeric columns as floats (finite), text columns as stripped strings."""
+def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str, ...] = ()) -> tuple[
+        list[str], dict[str, Any]]:
+    """Header and columns of a CSV: numeric columns as float arrays (finite), text columns as lists of
+    stripped strings. Blank lines are skipped; every problem names the file, line and column."""
     try:
         lines = path.read_text().splitlines()
     except OSError as exc:
         raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a CSV text file (not UTF-8)") from None
     rows = list(csv.reader(lines))
     if not rows:
         raise InputError(f"{path}:1: empty file; expected a header with {','.join(required)}")
@@ -69,32 +90,56 @@ def read_numeric_csv(path: Path, required: list[str], text_columns: tuple[str, .
     missing = [c for c in required if c not in head]
     if missing:
         raise InputError(f"{path}:1: missing column(s) {','.join(missing)}; need {','.join(required)}")
-    out: list[dict[str, Any]] = []
+    body: list[list[str]] = []
+    linenos: list[int] = []
     for lineno, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) != len(head):
             raise InputError(f"{path}:{lineno}: {len(row)} fields, the header has {len(head)}")
-        rec: dict[str, Any] = {}
-        for col, raw in zip(head, row, strict=True):
-            raw = raw.strip()
-            if col in text_columns:
-                rec[col] = raw
-                continue
-            try:
-                value = float(raw)
-            except ValueError:
-                raise InputError(f"{path}:{lineno}: column '{col}' is '{raw}', not a number") from None
-            if not math.isfinite(value):
-                raise InputError(f"{path}:{lineno}: column '{col}' is {raw}; values must be finite")
-            rec[col] = value
-        out.append(rec)
-    if not out:
+        body.append(row)
+        linenos.append(lineno)
+    if not body:
         raise InputError(f"{path}: no rows after the header")
-    return head, out
+    columns: dict[str, Any] = {}
+    for k, col in enumerate(head):
+        cells = [row[k].strip() for row in body]
+        if col in text_columns:
+            columns[col] = cells
+            continue
+        try:
+            values = np.array(cells, dtype=float)
+        except ValueError:
+            values = np.array([_number(c) for c in cells])
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raw = cells[int(bad[0])]
+            what = "not a number" if np.isnan(_number(raw)) and raw.lower() != "nan" else "values must be finite"
+            raise InputError(f"{path}:{linenos[int(bad[0])]}: column '{col}' is '{raw}', {what}")
+        columns[col] = values
+    return head, columns
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
+
+
+def read_numeric_csv(path: Path, required: list[str], text_columns: tuple[str, ...] = ()) -> tuple[
+        list[str], list[dict[str, Any]]]:
+    """Header and rows of a CSV; numeric columns as floats (finite), text columns as stripped strings."""
+    head, columns = read_numeric_table(path, required, text_columns)
+    n = len(next(iter(columns.values())))
+    lists = {c: (v if c in text_columns else v.tolist()) for c, v in columns.items()}
+    return head, [{c: lists[c][i] for c in head} for i in range(n)]
 
 
 def _nominal(report: dict[str, Any], tip: str, override: str | None) -> SerialChain:
+    from calsvc import robots
+    from calsvc.core.urdf import UrdfError, chain_from_urdf
+
     if override is not None:
         try:
             return robots.load(override)
@@ -122,6 +167,10 @@ def _nominal(report: dict[str, Any], tip: str, override: str | None) -> SerialCh
 def load_compensation_model(directory: Path, marker: str | None = None, tcp: np.ndarray | None = None,
                             nominal_robot: str | None = None, need_nominal: bool = True) -> CompensationModel:
     """A CompensationModel from a ``calsvc identify`` result directory (what the daemon can reuse too)."""
+    from calsvc.core import se3
+    from calsvc.core.compensation import CompensationModel
+    from calsvc.core.urdf import UrdfError, chain_from_urdf
+
     try:
         report = json.loads((directory / "report.json").read_text())
         robot_xml = (directory / "robot.urdf").read_text()
@@ -154,66 +203,126 @@ def load_compensation_model(directory: Path, marker: str | None = None, tcp: np.
     return CompensationModel(calibrated=calibrated, nominal=nominal, tool=tool, base_in_measurement=base_t)
 
 
+def predicted_accuracy(directory: Path) -> dict[str, Any] | None:
+    """The identified model's position error after calibration, on validation poses if there were any."""
+    try:
+        stats = json.loads((directory / "report.json").read_text()).get("statistics", {})
+    except (OSError, json.JSONDecodeError):
+        return None
+    for label in ("validation", "calibration"):
+        after = stats.get(label, {}).get("after")
+        if after:
+            return {"set": label, "rms": after.get("rms"), "max": after.get("max"), "mean": after.get("mean"),
+                    "poses_or_rows": after.get("count")}
+    return None
+
+
 def run_compensate(args: argparse.Namespace) -> int:
+    from calsvc.cli.identify import units_option, warn
+    from calsvc.core import se3
+    from calsvc.core.compensation import CompensationModel, corrected_joints, filtered_targets, to_base
+    from calsvc.io.observations import joint_columns
+    from calsvc.io.units import joint_unit_problems, looks_like_mm, unit_message
+
+    units = units_option(args.units)
     tcp = parse_vector(args.tcp, 3, "--tcp") if args.tcp else None
     model = load_compensation_model(args.model, args.marker, tcp, args.nominal_robot,
                                     need_nominal=args.mode == "filtered")
     if args.controller_tcp:
         controller_tcp = se3.transform(model.tool[:3, :3], parse_vector(args.controller_tcp, 3, "--controller-tcp"))
         model = CompensationModel(model.calibrated, model.nominal, model.tool, controller_tcp, model.base_in_measurement)
-    head, rows = read_numeric_csv(args.targets, ["x", "y", "z"], text_columns=("id",))
+    chain = model.calibrated
+    head, cols = read_numeric_table(args.targets, ["x", "y", "z"], text_columns=("id",))
+    count = len(cols["x"])
     quat_cols = ["qx", "qy", "qz", "qw"]
     full = all(c in head for c in quat_cols)
     if any(c in head for c in quat_cols) and not full:
         raise InputError(f"{args.targets}:1: orientations need all of qx,qy,qz,qw")
-    dof = model.calibrated.dof
-    joint_cols = [f"q{i + 1}" for i in range(dof)]
-    has_seeds = all(c in head for c in joint_cols)
-    pos = np.array([[r["x"], r["y"], r["z"]] for r in rows])
-    if float(np.median(np.linalg.norm(pos, axis=1))) > 30.0:
-        raise InputError(f"{args.targets}: positions look like millimetres; the file must hold metres")
+    seeded = any(c in chain.joint_names or (len(c) > 1 and c[0] == "q" and c[1:].isdigit()) for c in head)
+    joint_cols = joint_columns(head, chain.dof, chain.joint_names, args.targets, "seed") if seeded else []
+    unknown = [c for c in head if c not in ("x", "y", "z", "id", *quat_cols, *joint_cols)]
+    if unknown:
+        warn("compensate")(f"{args.targets}: ignoring unknown column(s) {', '.join(repr(c) for c in unknown)}")
+    pos = np.column_stack([cols["x"], cols["y"], cols["z"]])
+    seeds_in = np.column_stack([cols[c] for c in joint_cols]) if seeded else np.zeros((count, 0))
+    prismatic = [j.kind == "prismatic" for j in chain.joints]
+    problems = []
+    median = looks_like_mm(pos) if units.length is None else None
+    if median is not None:
+        problems.append(f"positions x,y,z look like millimetres (median distance {median:.1f})")
+    if seeded:
+        problems += joint_unit_problems(seeds_in, joint_cols, prismatic, list(chain.lower), list(chain.upper), units)
+    if problems:
+        raise InputError(f"{args.targets}: " + unit_message(problems))
+    pos = pos * units.length_scale
     targets: np.ndarray
     if full:
-        quats = np.array([[r[c] for c in quat_cols] for r in rows])
+        quats = np.column_stack([cols[c] for c in quat_cols])
         bad = np.flatnonzero(np.abs(np.linalg.norm(quats, axis=1) - 1.0) > 1e-3)
         if bad.size:
             raise InputError(f"{args.targets}:{int(bad[0]) + 2}: quaternion qx,qy,qz,qw is not of unit length")
-        targets = np.tile(np.eye(4), (len(rows), 1, 1))
+        targets = np.tile(np.eye(4), (count, 1, 1))
         targets[:, :3, :3] = se3.quat_to_matrix(quats)
         targets[:, :3, 3] = pos
     else:
         targets = pos
     targets = to_base(model, targets, args.frame)
-    seeds = np.array([[r[c] for c in joint_cols] for r in rows]) if has_seeds else _default_seeds(model.calibrated)
+    seeds = seeds_in * units.joint_scale(prismatic) if seeded else None
     result = (corrected_joints(model, targets, seeds) if args.mode == "joints"
               else filtered_targets(model, targets, seeds))
-    ids = [str(r.get("id", i)) for i, r in enumerate(rows)]
+    ids = cols["id"] if "id" in cols else [str(i) for i in range(count)]
     write_targets(args.out, ids, result.q, result.targets, result.residual, result.converged)
     failed = int(np.sum(~result.converged))
-    print(f"{len(rows)} targets -> {args.out} ({args.mode}, {args.frame} frame); "
-          f"max predicted residual {float(result.residual.max()) * 1e6:.2f} um"
-          + (f"; {failed} did not converge (see the converged column)" if failed else ""))
-    return 1 if failed == len(rows) else 0
-
-
-def _default_seeds(chain: SerialChain) -> np.ndarray:
-    lo, hi = np.maximum(chain.lower, -np.pi), np.minimum(chain.upper, np.pi)
-    mid = 0.5 * (lo + hi)
-    span = hi - lo
-    return np.array([mid, mid + 0.25 * span, mid - 0.25 * span])
+    start = chain if args.mode == "joints" else model.nominal
+    other = 0 if result.seed_index is None else int(np.sum(result.seed_index[result.converged] > 0))
+    notes: list[str] = []
+    if not seeded:
+        mid = np.degrees(0.5 * (np.maximum(start.lower, -np.pi) + np.minimum(start.upper, np.pi)))
+        notes.append("no seed columns (q1..qN or the joint names): the solver picks the configuration, starting "
+                     f"from the middle of the joint ranges (q = {', '.join(f'{v:.0f}' for v in mid)} deg)"
+                     + (f"; {other} targets were reached only from another start configuration, so the "
+                        "configuration may change between targets" if other else "")
+                     + ": give seed columns to choose it")
+    elif other:
+        notes.append(f"{other} targets were not reached from their own seed and were solved from another "
+                     "start configuration (check their joints)")
+    accuracy = predicted_accuracy(args.model)
+    conv = result.converged
+    summary: dict[str, Any] = {
+        "targets": count, "out": str(args.out), "mode": args.mode, "frame": args.frame,
+        "converged": int(np.sum(conv)), "failed": failed, "seeded": seeded,
+        "other_configuration": other,
+        "residual": {"max": float(result.residual[conv].max()) if conv.any() else None,
+                     "rms": float(np.sqrt(np.mean(result.residual[conv] ** 2))) if conv.any() else None},
+        "predicted_accuracy": accuracy, "warnings": notes, "units": {"length": "m", "angle": "rad"},
+    }
+    if args.json:
+        json.dump(summary, sys.stdout, indent=2)
+        print()
+    else:
+        for note in notes:
+            warn("compensate")(note)
+        line = (f"{count} targets -> {args.out} ({args.mode}, {args.frame} frame); "
+                f"max IK residual {float(result.residual[conv].max()) * 1e6 if conv.any() else float('nan'):.2f} um"
+                + (f"; {failed} did not converge (see the converged column)" if failed else ""))
+        print(line)
+        if accuracy is not None and accuracy.get("rms") is not None:
+            print(f"predicted accuracy: {accuracy['rms'] * 1e3:.4f} mm RMS, {accuracy['max'] * 1e3:.4f} mm max "
+                  f"(the identified model's error on its {accuracy['set']} poses)")
+    return 1 if failed == count else 0
 
 
 def write_targets(path: Path, ids: list[str], q: np.ndarray, targets: np.ndarray, residual: np.ndarray,
                   converged: np.ndarray) -> None:
+    from calsvc.core import se3
+
     full = targets.ndim == 3
+    xyz = targets[:, :3, 3] if full else targets
+    parts = [q, xyz] + ([se3.matrix_to_quat(targets[:, :3, :3])] if full else []) + [residual[:, None]]
+    numbers = np.hstack(parts).tolist()
+    flags = ["1" if c else "0" for c in converged]
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["id", *[f"q{i + 1}" for i in range(q.shape[1])], "x", "y", "z",
                     *(["qx", "qy", "qz", "qw"] if full else []), "residual", "converged"])
-        for i, ident in enumerate(ids):
-            xyz = targets[i][:3, 3] if full else targets[i]
-            row: list[object] = [ident, *(repr(float(v)) for v in q[i]), *(repr(float(v)) for v in xyz)]
-            if full:
-                row += [repr(float(v)) for v in se3.matrix_to_quat(targets[i][:3, :3])]
-            row += [repr(float(residual[i])), int(bool(converged[i]))]
-            w.writerow(row)
+        w.writerows([ident, *map(repr, row), flag] for ident, row, flag in zip(ids, numbers, flags, strict=True))

@@ -345,14 +345,31 @@ def solve_multistart(
     lower: Array,
     upper: Array,
     own: Array | None = None,
+    sample: int = 256,
     **options: float,
 ) -> BatchIKResult:
     """:func:`solve_batch` from each target's ``own`` seed (P, N) if given, then from each of the
     shared ``seeds`` (S, N) in turn for the targets not yet converged, then from the solution of
-    the nearest converged target (twice); the best answer per target is kept (lowest error)."""
+    the nearest converged target (twice); the best answer per target is kept (lowest error).
+
+    Without ``own`` and with more than ``2 * sample`` targets, a sample of them is solved first and
+    every target starts from its nearest solved sample target's joints."""
     t = np.asarray(targets, dtype=float)
     shared = np.atleast_2d(np.asarray(seeds, dtype=float))
     n_t = t.shape[0]
+    if own is None and n_t > 2 * sample:
+        # Many unseeded targets: solve an evenly spaced sample from every shared start, then start
+        # each target from the solution of its nearest solved sample target (a few iterations
+        # instead of a long walk from a distant start, and neighbours share a configuration).
+        picked = np.unique(np.linspace(0, n_t - 1, sample).astype(int))
+        first = solve_multistart(kinematics, t[picked], shared, lower, upper, sample=sample, **options)
+        if first.converged.any():
+            pool = picked[first.converged]
+            near = np.searchsorted(picked, _nearest(_points(t), pool, np.arange(n_t)))
+            res = solve_multistart(kinematics, t, shared, lower, upper, own=first.q[near], sample=sample, **options)
+            # Report the start configuration the answer descends from: the sample's, or a shared one.
+            origin = np.where(res.seed_index == 0, first.seed_index[near], res.seed_index - 1)
+            return replace(res, seed_index=origin)
     starts: list[Array] = ([] if own is None else [np.asarray(own, dtype=float)])
     starts += [np.broadcast_to(s, (n_t, shared.shape[1])) for s in shared]
     best: BatchIKResult | None = None
@@ -387,7 +404,7 @@ def solve_multistart(
     return best
 
 
-def spread_seeds(lower: Array, upper: Array, count: int = 12) -> Array:
+def spread_seeds(lower: Array, upper: Array, count: int = 24) -> Array:
     """``count`` start configurations: the middle of the range (capped at +-pi), the middle +-1/4 of
     the span, then a fixed quasi-random spread (the same every run)."""
     lo, hi = np.maximum(lower, -np.pi), np.minimum(upper, np.pi)

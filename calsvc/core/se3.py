@@ -201,22 +201,21 @@ def quat_to_matrix(q: Array) -> Array:
 def matrix_to_quat(r: Array) -> Array:
     """Quaternions (x, y, z, w), w >= 0, from rotation matrices (..., 3, 3)."""
     r = np.asarray(r, dtype=float)
-    flat = r.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    for i, m in enumerate(flat):
-        tr = np.trace(m)
-        if tr > 0:
-            s = np.sqrt(tr + 1.0) * 2
-            q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-            q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-        elif m[1, 1] > m[2, 2]:
-            s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-            q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-        else:
-            s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-            q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-        qa = np.asarray(q)
-        out[i] = -qa if qa[3] < 0 else qa
-    return out.reshape(r.shape[:-2] + (4,))
+    m = r.reshape(-1, 3, 3)
+    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = m00 + m11 + m22
+    # Shepperd's method: divide by the largest of 4w^2, 4x^2, 4y^2, 4z^2 (every branch at once).
+    case = np.where(tr > 0, 0, np.where((m00 > m11) & (m00 > m22), 1, np.where(m11 > m22, 2, 3)))
+    big = np.stack([tr, m00 - m11 - m22, m11 - m00 - m22, m22 - m00 - m11])
+    s = np.sqrt(np.maximum(big[case, np.arange(len(m))] + 1.0, 1e-300)) * 2
+    d21, d02, d10 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    s01, s02, s12 = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    q = np.choose(case[None, :], [
+        np.stack([d21 / s, d02 / s, d10 / s, 0.25 * s]),
+        np.stack([0.25 * s, s01 / s, s02 / s, d21 / s]),
+        np.stack([s01 / s, 0.25 * s, s12 / s, d02 / s]),
+        np.stack([s02 / s, s12 / s, 0.25 * s, d10 / s]),
+    ])
+    out = np.where(q[3] < 0, -q, q).T
+    result: Array = out.reshape(r.shape[:-2] + (4,))
+    return result
