@@ -362,12 +362,13 @@ def solve_multistart(
         # each target from the solution of its nearest solved sample target (a few iterations
         # instead of a long walk from a distant start, and neighbours share a configuration).
         picked = np.unique(np.linspace(0, n_t - 1, sample).astype(int))
-        first = solve_multistart(kinematics, t[picked], shared, lower, upper, sample=sample, **options)  # type: ignore[arg-type]
+        first = solve_multistart(kinematics, t[picked], shared, lower, upper, None, sample,
+                                 **options)
         if first.converged.any():
             pool = picked[first.converged]
             near = np.searchsorted(picked, _nearest(_points(t), pool, np.arange(n_t)))
             res = solve_multistart(kinematics, t, shared, lower, upper, own=first.q[near], sample=sample,
-                                   **options)  # type: ignore[arg-type]
+                                   **options)
             # Report the start configuration the answer descends from: the sample's, or a shared one.
             origin = np.where(res.seed_index == 0, first.seed_index[near], res.seed_index - 1)
             return replace(res, seed_index=origin)
