@@ -22,21 +22,26 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from calsvc.cli.compensate import parse_vector
-from calsvc.cli.identify import parse_markers
+from calsvc.cli.identify import parse_markers, units_option
 from calsvc.cli.main import UsageError, busy
-from calsvc.core import design, se3
-from calsvc.io.models import load_model
 from calsvc.io.observations import InputError
-from calsvc.io.yamlfile import read_yaml_mapping
+
+if TYPE_CHECKING:
+    from calsvc.core import design
+
+CRITERIA = ("D", "O1", "O2", "O3", "O4", "O5")
+"""calsvc.core.design.CRITERIA (repeated so that --help does not import the core)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    p = sub.add_parser("design", help="choose calibration poses (D-optimal / O1-O5) and predict the accuracy")
+    p = sub.add_parser("design", help="choose calibration poses (D-optimal / O1-O5) and predict the accuracy",
+                       description=__doc__.split("\n\n", 1)[1].replace("``", "'") + "\nLengths are metres "
+                       "(--units mm: --box, --instrument X,Y,Z and --range in mm), angles radians unless named DEG.")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--robot", help="a bundled robot (see `calsvc robots`)")
     src.add_argument("--urdf", type=Path, help="the nominal robot URDF")
@@ -44,10 +49,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--tip", help="the frame the markers hang from (required with --urdf)")
     p.add_argument("--marker", action="append", default=[], metavar="NAME=X,Y,Z",
                    help="a marker's nominal offset in the tip frame, metres (default: the tip origin)")
-    p.add_argument("--poses", type=int, default=50, help="how many poses to choose (default 50)")
-    p.add_argument("--criterion", choices=list(design.CRITERIA), default="D", help="selection index (default D)")
-    p.add_argument("--candidates", type=int, default=10_000, help="random joint candidates (default 10000)")
+    p.add_argument("--poses", type=int, default=50, help="how many poses to choose")
+    p.add_argument("--criterion", choices=list(CRITERIA), default="D", help="selection index")
+    p.add_argument("--candidates", type=int, default=10_000, help="random joint candidates")
     p.add_argument("--box", metavar="X0,Y0,Z0,X1,Y1,Z1", help="workspace box for the markers, base frame (m)")
+    p.add_argument("--units", help="m or mm: the unit of --box, --instrument X,Y,Z and --range (default: m; "
+                                   "values that look like mm are refused)")
     p.add_argument("--grid", metavar="NX,NY,NZ", help="Cartesian grid in --box reached by IK instead of random joints")
     p.add_argument("--obstacles", type=Path, help="YAML file of boxes / cylinders (or a coupon fixture)")
     p.add_argument("--instrument", metavar="X,Y,Z[,R,P,Y]",
@@ -56,7 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--fov", type=float, metavar="DEG", help="half-angle of the instrument's view cone")
     p.add_argument("--line-of-sight", action="store_true", help="require a clear line past links and obstacles")
     p.add_argument("--sigma", type=float, default=20e-6, help="instrument 1-sigma per axis (m) for predictions")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed of the candidates")
     p.add_argument("--out", type=Path, required=True, help="CSV of the chosen poses: pose,q1..qN (radians)")
     p.add_argument("--report", type=Path, help="also write the report as JSON")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -74,6 +81,9 @@ def _floats(value: Any, n: int, where: str) -> np.ndarray:
 
 
 def load_obstacles(path: Path) -> list[design.Obstacle]:
+    from calsvc.core import design, se3
+    from calsvc.io.yamlfile import read_yaml_mapping
+
     data = read_yaml_mapping(path, "'obstacles' (or 'coupons')")
     out: list[design.Obstacle] = []
     for i, item in enumerate(data.get("obstacles") or []):
@@ -115,23 +125,41 @@ def load_obstacles(path: Path) -> list[design.Obstacle]:
     return out
 
 
-def _instrument(args: argparse.Namespace) -> design.InstrumentView | None:
+def _instrument(args: argparse.Namespace, scale: float = 1.0) -> design.InstrumentView | None:
+    from calsvc.core import design, se3
+
     if args.instrument is None:
         if args.range or args.fov is not None or args.line_of_sight:
             raise UsageError("--range, --fov and --line-of-sight need --instrument X,Y,Z[,R,P,Y]")
         return None
     parts = args.instrument.split(",")
     vec = parse_vector(args.instrument, 6 if len(parts) == 6 else 3, "--instrument")
-    pose = se3.transform(se3.rpy_matrix(*vec[3:]) if vec.size == 6 else np.eye(3), vec[:3])
+    _check_metres(vec[:3], scale, "--instrument")
+    pose = se3.transform(se3.rpy_matrix(*vec[3:]) if vec.size == 6 else np.eye(3), vec[:3] * scale)
     lo, hi = (0.0, float("inf"))
     if args.range:
-        lo, hi = (float(v) for v in parse_vector(args.range, 2, "--range"))
+        rng_values = parse_vector(args.range, 2, "--range")
+        _check_metres(rng_values, scale, "--range")
+        lo, hi = (float(v) * scale for v in rng_values)
     fov = float(np.pi) if args.fov is None else float(np.radians(args.fov))
     return design.InstrumentView(pose, lo, hi, fov, bool(args.line_of_sight))
 
 
+def _check_metres(values: np.ndarray, scale: float, option: str) -> None:
+    if scale == 1.0 and float(np.max(np.abs(values))) > 30.0:
+        raise UsageError(f"{option}: values up to {float(np.max(np.abs(values))):g} look like millimetres; "
+                         "give metres or add --units mm")
+
+
 def run_design(args: argparse.Namespace) -> int:
+    from calsvc.core import design
+    from calsvc.io.models import load_model
+
     started = time.perf_counter()
+    units = units_option(args.units)
+    if units.angle is not None:
+        raise UsageError("--units: design takes a length unit only (m or mm)")
+    scale = units.length_scale
     source = load_model(robot=args.robot, urdf=args.urdf, tip=args.tip, table=args.table)
     chain = source.chain
     markers = parse_markers(args.marker) or {"tcp": np.zeros(3)}
@@ -141,6 +169,8 @@ def run_design(args: argparse.Namespace) -> int:
     box = None
     if args.box:
         b = parse_vector(args.box, 6, "--box")
+        _check_metres(b, scale, "--box")
+        b = b * scale
         if np.any(b[3:] <= b[:3]):
             raise UsageError("--box: the upper corner must exceed the lower corner on every axis")
         box = (b[:3], b[3:])
@@ -154,7 +184,7 @@ def run_design(args: argparse.Namespace) -> int:
     else:
         q = design.joint_candidates(chain, args.candidates, rng)
     obstacles = load_obstacles(args.obstacles) if args.obstacles else []
-    instrument = _instrument(args)
+    instrument = _instrument(args, scale)
     ok = design.feasible(chain, q, list(markers.values()), box, obstacles, instrument)
     pool = q[ok]
     if len(pool) < args.poses:

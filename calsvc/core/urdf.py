@@ -8,6 +8,8 @@ came from a DH table.
 
 from __future__ import annotations
 
+import io
+import re
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 
@@ -84,18 +86,28 @@ def chain_from_urdf(xml: str, tip: str, name: str | None = None) -> SerialChain:
 
 
 def _tree(xml: str) -> ET.Element:
+    """The parsed document, comments kept; its namespace prefixes (e.g. ``xacro``) are registered so
+    that writing it back keeps them instead of inventing ``ns0``."""
     try:
-        return ET.fromstring(xml)
+        for _, (prefix, uri) in ET.iterparse(io.StringIO(xml), events=("start-ns",)):
+            if prefix and not re.match(r"ns\d+$", prefix):
+                ET.register_namespace(prefix, uri)
+        return ET.fromstring(xml, parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
     except ET.ParseError as exc:
         raise UrdfError(f"the URDF is not well-formed XML: {exc}") from exc
 
 
+def kinematic_joints(tree: ET.Element) -> list[ET.Element]:
+    """The robot's ``<joint>`` elements: children of ``<robot>`` (not a ``<transmission>``'s joint)."""
+    return [el for el in tree if el.tag == "joint"]
+
+
 def _has_link(xml: str, name: str) -> bool:
-    return any(link.get("name") == name for link in _tree(xml).iter("link"))
+    return any(link.tag == "link" and link.get("name") == name for link in _tree(xml))
 
 
 def _child_link_of_joint(xml: str, joint: str) -> str:
-    for el in _tree(xml).iter("joint"):
+    for el in kinematic_joints(_tree(xml)):
         if el.get("name") == joint:
             child = el.find("child")
             return "" if child is None else str(child.get("link", ""))
@@ -104,7 +116,7 @@ def _child_link_of_joint(xml: str, joint: str) -> str:
 
 def _parent_links(xml: str) -> dict[str, str]:
     out: dict[str, str] = {}
-    for el in _tree(xml).iter("joint"):
+    for el in kinematic_joints(_tree(xml)):
         parent, child = el.find("parent"), el.find("child")
         if parent is not None and child is not None:
             out[str(child.get("link"))] = str(parent.get("link"))
@@ -113,8 +125,8 @@ def _parent_links(xml: str) -> dict[str, str]:
 
 def _root_link(xml: str) -> str:
     tree = _tree(xml)
-    children = {c.get("link") for c in tree.iter("child")}
-    roots = [str(link.get("name")) for link in tree.iter("link") if link.get("name") not in children]
+    children = {c.get("link") for j in kinematic_joints(tree) for c in j.iter("child")}
+    roots = [str(link.get("name")) for link in tree if link.tag == "link" and link.get("name") not in children]
     return roots[0] if roots else ""
 
 
@@ -166,10 +178,14 @@ def chain_to_urdf(chain: SerialChain, robot_name: str | None = None) -> str:
 
 
 def rewrite_joint_origins(xml: str, corrections: Mapping[str, Array]) -> ET.Element:
-    """Parse ``xml`` and right-multiply each named joint's origin by its correction transform."""
+    """Parse ``xml`` and right-multiply each named joint's origin by its correction transform.
+
+    Only kinematic joints (children of ``<robot>``) are edited; a ``<transmission>``'s ``<joint>``
+    of the same name, comments' neighbours and other namespaces' elements are left as they are.
+    """
     tree = _tree(xml)
     found = set()
-    for el in tree.iter("joint"):
+    for el in kinematic_joints(tree):
         name = el.get("name")
         if name is not None and name in corrections:
             old = el.find("origin")

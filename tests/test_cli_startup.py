@@ -1,0 +1,84 @@
+"""`calsvc` start-up: only the chosen command's module is imported; the command table is complete."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import subprocess
+import sys
+
+import pytest
+
+from calsvc.cli import main as cli
+
+HEAVY = ("scipy", "pinocchio", "zenoh", "rich", "pydantic", "matplotlib")
+
+PROBE = """
+import sys
+from calsvc.cli.main import main
+try:
+    main({argv!r})
+except SystemExit:
+    pass
+print("IMPORTED:" + ",".join(m for m in {heavy!r} if m in sys.modules))
+"""
+
+
+def _imported(argv: list[str]) -> list[str]:
+    proc = subprocess.run([sys.executable, "-c", PROBE.format(argv=argv, heavy=HEAVY)], capture_output=True,
+                          text=True, check=True)
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("IMPORTED:"))
+    return [m for m in line.removeprefix("IMPORTED:").split(",") if m]
+
+
+@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["identify", "--help"], ["compensate", "--help"],
+                                  ["design", "--help"], ["robots", "--help"]])
+def test_version_and_help_import_no_heavy_module(argv: list[str]) -> None:
+    assert _imported(argv) == []
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> argparse._SubParsersAction:  # type: ignore[type-arg]
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+
+
+def test_command_table_matches_the_modules() -> None:
+    registered: dict[str, tuple[str, str]] = {}
+    for name in cli.COMMAND_MODULES:
+        parser = argparse.ArgumentParser()
+        sub = parser.add_subparsers()
+        importlib.import_module(name).register(sub)
+        helps = {a.dest: a.help for a in sub._choices_actions}
+        for command in sub.choices:
+            registered[command] = (name, str(helps[command]))
+    assert registered == cli.COMMANDS
+
+
+def test_help_lists_every_command_and_a_chosen_one_gets_its_real_parser(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    listing = capsys.readouterr().out
+    assert all(command in listing for command in cli.COMMANDS)
+    parser = cli.build_parser(["identify"])
+    identify = _subparsers(parser).choices["identify"]
+    assert any("--observations" in a.option_strings for a in identify._actions)
+    # Other commands are placeholders until chosen.
+    assert not _subparsers(parser).choices["serve"]._actions
+
+
+def test_help_shows_defaults_and_the_csv_columns(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        cli.main(["identify", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: 5e-05)" in text and "(default: 100)" in text and "(default: linear)" in text
+    assert "pose,q1,...,qN,marker,x,y,z" in text and "metres" in text and "radians" in text
+    with pytest.raises(SystemExit):
+        cli.main(["compensate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "x,y,z" in text and "(default: joints)" in text and "(default: base)" in text
+
+
+def test_design_criteria_repeat_the_core() -> None:
+    from calsvc.cli.design import CRITERIA
+    from calsvc.core.design import CRITERIA as CORE
+
+    assert CRITERIA == CORE
