@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from calsvc.cli import levels
 from calsvc.cli.main import UsageError, busy
 from calsvc.io.units import UNITS_HELP, Units, parse_units
 
@@ -71,6 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="position 1-sigma in metres for rows without a sigma column")
     p.add_argument("--max-iterations", type=int, default=100, help="Levenberg-Marquardt iteration limit")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    levels.add_options(p)
     p.set_defaults(func=run_identify)
 
     s = sub.add_parser("sphere-fit", help="centre of a flange/SMR from points measured over reorientations",
@@ -162,7 +164,7 @@ def expand_parameters(specs: Sequence[str], names: Sequence[str], joints: Sequen
 
 def run_identify(args: argparse.Namespace) -> int:
     from calsvc.core.errormodel import ErrorModel
-    from calsvc.core.identify import IdentifyOptions, InsufficientData, calibrate
+    from calsvc.core.identify import IdentifyOptions, InsufficientData
     from calsvc.io.models import load_model
     from calsvc.io.observations import InputError, read_csv
     from calsvc.io.results import write_result_dir
@@ -196,24 +198,29 @@ def run_identify(args: argparse.Namespace) -> int:
                               fit_base=base0 is None, fixed=fixed, free=free)
     try:
         with busy(f"identifying {chain.name} from {cal.n_poses} poses", quiet=args.json):
-            result = calibrate(chain, cal, val, marker0=markers, base0=base0, options=options)
+            fitted = levels.identify_level(args, source, cal, val, markers, options, base0=base0)
     except InsufficientData as exc:
         raise InputError(f"{args.observations}: {exc}") from exc
     regions = {"calibration": read_regions(args.observations)}
     if args.validation:
         regions["validation"] = read_regions(args.validation)
+    result = fitted.result
     extra: dict[str, Any] = {"model_source": source.origin,
                              "options": {"units": {"length": units.length or "m", "angle": units.angle or "rad"},
                                          "base_fixed": base0 is not None, "fixed": list(fixed),
                                          "free": None if free is None else list(free),
                                          "max_iterations": args.max_iterations, "loss": args.loss,
                                          "sigma": args.sigma}}
-    out = write_result_dir(result, source.urdf, args.out, extra=extra, observations=(cal, val), regions=regions)
+    extra |= fitted.report_extra(chain.name)
+    out = write_result_dir(result, source.urdf, args.out, extra=extra, observations=(cal, val), regions=regions,
+                           files=fitted.files(chain.name))
     report = result.report() | extra
     if args.json:
         json.dump(report | {"results": str(out)}, sys.stdout, indent=2)
         print()
         return 0
+    if fitted.selection is not None:
+        levels.print_selection(fitted.selection)
     print_summary(report, out)
     return 0
 
