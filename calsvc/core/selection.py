@@ -334,15 +334,16 @@ def identify(
     options: IdentifyOptions | None = None,
     torques: Callable[[Array], Array] | None = None,
     folds: int = 5,
+    base0: Array | None = None,
 ) -> tuple[CalibrationResult, Selection | None]:
     """One level's calibration, or (``level='auto'``) the level chosen by :func:`select_model`.
 
     With ``auto`` the selection's warnings are added to the result's.
     """
     if level == "auto":
-        selection = select_model(chain, observations, validation, marker0, options=options, torques=torques,
-                                 folds=folds)
+        selection = select_model(chain, observations, validation, marker0, base0=base0, options=options,
+                                 torques=torques, folds=folds)
         result = selection.result
         result.warnings.extend(w for w in selection.warnings if w not in result.warnings)
         return result, selection
-    return fit_level(level, chain, observations, validation, marker0, options=options, torques=torques), None
+    return fit_level(level, chain, observations, validation, marker0, base0, options=options, torques=torques), None
