@@ -97,6 +97,18 @@ class ScriptedTransport(_Script):
         super().__init__(exchanges, chunk)
         self.closes = closes
         self.closed = self.finished = False
+        self.opens = self.closings = 0
+
+    def connector(self) -> Callable[..., ScriptedTransport]:
+        """A ``connect()`` that reopens this same script: one script spans the driver's reconnections
+        (``opens`` and ``closings`` count them; answers not yet read are lost with the connection)."""
+
+        def connect(*_args: object) -> ScriptedTransport:
+            self.opens += 1
+            self.closed = False
+            return self
+
+        return connect
 
     def send(self, data: bytes) -> None:
         if self.closed:
@@ -117,6 +129,9 @@ class ScriptedTransport(_Script):
         self.finished = True
 
     def close(self) -> None:
+        if not self.closed:
+            self.closings += 1
+            self.readable.clear()
         self.closed = True
 
 

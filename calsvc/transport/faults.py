@@ -51,14 +51,18 @@ class FaultKnobs:
         """How a corrupted reply looks (override to keep the damage detectable by the protocol)."""
         return flip_one_byte(data, self.rng, 0, max(len(data) - 1, 0))
 
-    def faulted(self, data: bytes, corrupt: Callable[[bytes], bytes] | None = None) -> bytes | None:
-        """The bytes to send for a reply after the fault knobs (None: send nothing); sleeps ``delay``."""
+    def lost(self) -> bool:
+        """True when this request or reply is lost: the device is ``silent``, or ``drop_rate`` struck."""
         if self.silent:
             self.stats["silenced"] += 1
-            return None
+            return True
         if self.drop_rate and self.rng.random() < self.drop_rate:
             self.stats["dropped"] += 1
-            return None
+            return True
+        return False
+
+    def damaged(self, data: bytes, corrupt: Callable[[bytes], bytes] | None = None) -> bytes:
+        """``data`` as it goes out: corrupted at ``corrupt_rate``, after ``delay`` seconds."""
         if self.corrupt_rate and self.rng.random() < self.corrupt_rate:
             data = (corrupt or self.corrupt)(data)
             self.stats["corrupted"] += 1
@@ -66,3 +70,7 @@ class FaultKnobs:
             time.sleep(self.delay)
         self.stats["replies"] += 1
         return data
+
+    def faulted(self, data: bytes, corrupt: Callable[[bytes], bytes] | None = None) -> bytes | None:
+        """The bytes to send for a reply after the fault knobs (None: send nothing); sleeps ``delay``."""
+        return None if self.lost() else self.damaged(data, corrupt)

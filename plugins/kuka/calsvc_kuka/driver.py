@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -27,10 +28,10 @@ from calsvc.errors import (
     Unreachable,
 )
 from calsvc.plugins import DeviceInfo, PluginConfig, Pose, RobotStatus, check_joint_target, split_address
+from calsvc.transport import Transport, tcp
 from calsvc_kuka import handshake as hs
 from calsvc_kuka.client import VarProxyClient
 from calsvc_kuka.kinematics import e6pos_from, e6pos_matrix, solve_branches, status_turn
-from calsvc_kuka.transport import TcpTransport, Transport
 
 
 class KukaRobotConfig(PluginConfig):
@@ -71,14 +72,15 @@ _MOVER_ERRORS: dict[int, type[DeviceError]] = {
 class KukaRobot:
     Config = KukaRobotConfig
 
-    def __init__(self, config: KukaRobotConfig, transport: Transport | None = None) -> None:
+    def __init__(self, config: KukaRobotConfig, connect: Callable[[], Transport] | None = None) -> None:
+        """``connect`` opens a transport (calsvc.transport's TCP to host:port by default; tests script one)."""
         self.config = config
         self.chain = robots.load(config.robot)
         if self.chain.dof != 6:
             raise ValueError(f"the kuka driver drives 6-axis arms; {config.robot} has {self.chain.dof} joints")
         self.flange = se3.transform(se3.rpy_matrix(*config.flange_rpy))
         self.client = VarProxyClient(
-            transport or TcpTransport(config.host, config.port, config.connect_timeout),
+            connect or tcp(config.host, config.port, config.connect_timeout),
             timeout=config.timeout,
             retries=config.retries,
             retry_delay=config.retry_delay,

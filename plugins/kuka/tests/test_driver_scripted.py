@@ -13,6 +13,7 @@ from calsvc_kuka.driver import KukaRobot
 from calsvc_protocols.kuka import Reply, encode_read, encode_reply, encode_write
 
 from calsvc.errors import DeviceFault, DeviceTimeout, LimitViolation, NotConnected, ProtocolError, Unreachable
+from calsvc.testing import ScriptedTransport
 
 AXIS_HOME = "{E6AXIS: A1 0.0, A2 -90.0, A3 90.0, A4 0.0, A5 0.0, A6 0.0, E1 0.0, E2 0.0, E3 0.0, E4 0.0, E5 0.0, E6 0.0}"
 Step = tuple[bytes, bytes | None]
@@ -26,43 +27,12 @@ def wr(msg_id: int, name: str, value: str, ok: bool = True) -> Step:
     return encode_write(msg_id, name, value), encode_reply(Reply(msg_id, 1, value, ok))
 
 
-class ScriptedTransport:
-    """Replays (expected request bytes, reply bytes or None for silence) in order."""
-
-    def __init__(self, script: list[Step]) -> None:
-        self.script = list(script)
-        self.index = 0
-        self.pending: bytes | None = None
-        self.opens = 0
-        self.closes = 0
-
-    def open(self) -> None:
-        self.opens += 1
-
-    def send(self, data: bytes) -> None:
-        assert self.index < len(self.script), f"unscripted request {data!r}"
-        expected, reply = self.script[self.index]
-        assert data == expected, f"step {self.index}: sent {data!r}, script expects {expected!r}"
-        self.index += 1
-        self.pending = reply
-
-    def recv(self, timeout: float) -> bytes:
-        if self.pending is None:
-            time.sleep(timeout)
-            raise TimeoutError
-        data, self.pending = self.pending, None
-        return data
-
-    def close(self) -> None:
-        self.closes += 1
-
-
 @contextmanager
 def expected_protocol(script: list[Step], **config: Any) -> Iterator[tuple[KukaRobot, ScriptedTransport]]:
-    transport = ScriptedTransport(script)
-    robot = KukaRobot(KukaRobot.Config(**{"retry_delay": 0.0, "poll_interval": 0.0, **config}), transport)
+    transport = ScriptedTransport(script)  # one script across the driver's reconnections
+    robot = KukaRobot(KukaRobot.Config(**{"retry_delay": 0.0, "poll_interval": 0.0, **config}), transport.connector())
     yield robot, transport
-    assert transport.index == len(transport.script), f"only {transport.index} of {len(script)} steps used"
+    transport.check_consumed()
 
 
 CONNECT = [rd(1, "$AXIS_ACT", AXIS_HOME), wr(2, "CALSVC_VEL", "10")]
@@ -134,7 +104,7 @@ def test_corrupted_reply_is_rejected_and_retried_on_a_new_connection() -> None:
     with expected_protocol([*CONNECT, (encode_read(3, "$AXIS_ACT"), bad_tail), good]) as (robot, t):
         robot.connect()
         assert np.allclose(np.degrees(robot.read_joints()), [0, -90, 90, 0, 0, 0])
-    assert t.opens == 2 and t.closes == 1
+    assert t.opens == 2 and t.closings == 1
 
 
 def test_reply_with_a_stale_id_or_wrong_mode_is_never_accepted() -> None:

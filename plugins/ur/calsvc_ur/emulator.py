@@ -9,7 +9,6 @@ connections, answer nothing), ``delay`` (seconds before every reply), and :meth:
 
 from __future__ import annotations
 
-import contextlib
 import random
 import select
 import socket
@@ -36,10 +35,15 @@ from calsvc_protocols.ur.rtde_types import OUTPUTS, TYPE_SIZES, VECTOR_TYPES
 from calsvc_protocols.ur.urscript import ScriptBuffer
 
 from calsvc.sim.world import World
+from calsvc.transport import Connection, TcpServer
 from calsvc_ur.controller import EmulatedController, factory_calibration
 from calsvc_ur.kinematics import pose_vector
 
 Handler = Callable[[socket.socket, int], None]
+
+
+def _on_socket(handler: Handler) -> Callable[[Connection], None]:
+    return lambda conn: handler(conn.sock, conn.number)
 
 
 def _default(typ: str) -> Any:
@@ -51,48 +55,9 @@ def _default(typ: str) -> Any:
     return 0.0 if typ == "DOUBLE" else 0
 
 
-class _Listener:
-    def __init__(self, name: str, host: str, port: int, handler: Handler, owner: UREmulator) -> None:
-        self.name, self.handler, self.owner = name, handler, owner
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind((host, port))
-        self.sock.listen(8)
-        self.port = int(self.sock.getsockname()[1])
-        self.thread = threading.Thread(target=self._accept, name=f"ur-emulator-{name}", daemon=True)
-
-    def _accept(self) -> None:
-        while not self.owner._stopping.is_set():
-            try:
-                readable, _, _ = select.select([self.sock], [], [], 0.05)
-                if not readable:
-                    continue
-                conn, _ = self.sock.accept()
-            except (OSError, ValueError):
-                return
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            cid = self.owner._register(conn)
-            threading.Thread(
-                target=self._serve, args=(conn, cid), name=f"ur-emulator-{self.name}-{cid}", daemon=True
-            ).start()
-
-    def _serve(self, conn: socket.socket, cid: int) -> None:
-        try:
-            self.handler(conn, cid)
-        except (OSError, ValueError):  # the peer went away, or stop() closed the socket
-            pass
-        finally:
-            self.owner._unregister(cid)
-            with contextlib.suppress(OSError):
-                conn.close()
-
-    def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self.sock.close()
-
-
 class UREmulator:
     name: ClassVar[str] = "ur"
+    default_cell: ClassVar[str] = "ensta-ur10e"
 
     def __init__(
         self,
@@ -135,10 +100,7 @@ class UREmulator:
         self.random = random.Random(self.seed)
         self.controller = EmulatedController(world, powered=powered)
         self.ports: dict[str, int] = {}
-        self._listeners: list[_Listener] = []
-        self._connections: dict[int, socket.socket] = {}
-        self._conn_lock = threading.Lock()
-        self._next_cid = 0
+        self._servers: list[TcpServer] = []
         self._stopping = threading.Event()
         self._kinematics: KinematicsInfo | None = None
         self._kin_lock = threading.Lock()
@@ -152,46 +114,34 @@ class UREmulator:
             "primary": self._serve_primary,
             "secondary": self._serve_primary,
         }
+        self._stopping.clear()
+        servers = [TcpServer(_on_socket(handlers[name]), self.host, port, name=f"ur-emulator-{name}")
+                   for name, port in self.requested_ports.items()]
         try:
-            for name, port in self.requested_ports.items():
-                listener = _Listener(name, self.host, port, handlers[name], self)
-                self._listeners.append(listener)
-                self.ports[name] = listener.port
+            for server in servers:  # claim every port, or none
+                server.bind()
         except OSError:
-            for listener in self._listeners:
-                listener.close()
-            self._listeners, self.ports = [], {}
+            for server in servers:
+                server.stop()
             raise
+        self._servers = servers
+        self.ports = {name: server.port for name, server in zip(self.requested_ports, servers, strict=True)}
         self.controller.start()
         threading.Thread(target=self.kinematics, name="ur-emulator-calibration", daemon=True).start()
-        for listener in self._listeners:
-            listener.thread.start()
+        for server in servers:
+            server.start()
         return f"{self.host}:{self.ports['rtde']}"
 
     def stop(self) -> None:
         self._stopping.set()
-        for listener in self._listeners:
-            listener.close()
-        with self._conn_lock:
-            conns = list(self._connections.values())
-        for conn in conns:
-            with contextlib.suppress(OSError):
-                conn.shutdown(socket.SHUT_RDWR)
-            with contextlib.suppress(OSError):
-                conn.close()
+        for server in self._servers:
+            server.stop()
         self.controller.shutdown()
-        for listener in self._listeners:
-            listener.thread.join(timeout=1.0)
 
-    def _register(self, conn: socket.socket) -> int:
-        with self._conn_lock:
-            self._next_cid += 1
-            self._connections[self._next_cid] = conn
-            return self._next_cid
-
-    def _unregister(self, cid: int) -> None:
-        with self._conn_lock:
-            self._connections.pop(cid, None)
+    def reset_connections(self) -> None:
+        """Reset every open connection on every port, as a controller reboot does."""
+        for server in self._servers:
+            server.reset_connections()
 
     # --- fault knobs --------------------------------------------------------------------------
     def protective_stop(self) -> None:
