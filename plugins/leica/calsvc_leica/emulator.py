@@ -13,8 +13,6 @@ changes go to every client. Fault knobs (attributes, also constructor options):
 
 from __future__ import annotations
 
-import contextlib
-import socket
 import threading
 import time
 from typing import Any, ClassVar
@@ -23,6 +21,7 @@ from calsvc_protocols.emscon import DEFAULT_PORT, Decoder, ServerPacket, StatusC
 from calsvc_protocols.errors import ProtocolError
 
 from calsvc.sim.world import World
+from calsvc.transport import Connection, TcpServer
 from calsvc_leica.tracker import SimTracker
 
 
@@ -37,56 +36,37 @@ def _pick(names: list[str], preferred: str, what: str) -> str:
 class _Session:
     """One client connection: reads commands, hands them to the tracker, writes the answers."""
 
-    def __init__(self, emulator: EmsconEmulator, sock: socket.socket) -> None:
+    def __init__(self, emulator: EmsconEmulator, conn: Connection) -> None:
         self.emulator = emulator
-        self.sock = sock
+        self.conn = conn
         self.decoder = Decoder("server")
-        self.send_lock = threading.Lock()
-        self.closed = False
 
     def send(self, packet: ServerPacket) -> None:
-        if self.emulator.silent or self.closed:
-            return
-        with self.send_lock:
-            try:
-                self.sock.sendall(encode(packet))
-            except OSError:
-                self.close()
+        if not self.emulator.silent:
+            self.conn.send(encode(packet))
 
     def close(self) -> None:
-        self.closed = True
-        with contextlib.suppress(OSError):
-            self.sock.shutdown(socket.SHUT_RDWR)
-        self.sock.close()
+        self.conn.close()
 
     def run(self) -> None:
-        try:
-            while not self.closed:
-                try:
-                    data = self.sock.recv(65536)
-                except OSError:
-                    break
-                if not data:
-                    break
-                if self.emulator.silent:
-                    continue
-                try:
-                    commands = self.decoder.feed(data)
-                except ProtocolError:
-                    break  # no way to resynchronise a binary stream: drop the client
-                for command in commands:
-                    if self.emulator.delay > 0:
-                        time.sleep(self.emulator.delay)
-                    self.emulator.tracker.execute(command, self.send)  # type: ignore[arg-type]
-        finally:
-            self.close()
-            self.emulator._forget(self)
+        while data := self.conn.recv():
+            if self.emulator.silent:
+                continue
+            try:
+                commands = self.decoder.feed(data)
+            except ProtocolError:
+                return  # no way to resynchronise a binary stream: drop the client
+            for command in commands:
+                if self.emulator.delay > 0:
+                    time.sleep(self.emulator.delay)
+                self.emulator.tracker.execute(command, self.send)  # type: ignore[arg-type]
 
 
 class EmsconEmulator:
     """Serves emScon on ``host:port`` for one instrument/marker pair of a World."""
 
     name: ClassVar[str] = "leica"
+    default_cell: ClassVar[str] = "irb120"
 
     def __init__(self, world: World, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
                  instrument: str | None = None, marker: str | None = None, *,
@@ -96,7 +76,6 @@ class EmsconEmulator:
                  temperature: float = 20.0, pressure: float = 1013.25, humidity: float = 45.0,
                  serial_number: int = 960001, seed: int | None = None) -> None:
         self.world = world
-        self.host, self.port = host, int(port)
         instrument = instrument or _pick(list(world.instruments), "at960", "instrument")
         marker = marker or _pick(list(world.markers), "smr1", "marker")
         self.silent = bool(silent)
@@ -110,12 +89,25 @@ class EmsconEmulator:
             time_scale=world.config.time_scale if time_scale is None else float(time_scale),
             temperature=float(temperature), pressure=float(pressure), humidity=float(humidity),
             serial_number=int(serial_number), seed=seed)
+        self.instrument, self.marker = instrument, marker
         self._sessions: list[_Session] = []
         self._lock = threading.Lock()
-        self._server: socket.socket | None = None
         self._stop = threading.Event()
         self._booting_until = 0.0
-        self.connections = 0
+        self.server = TcpServer(self._serve, host, int(port), name="emscon",
+                                admit=lambda: time.monotonic() >= self._booting_until)  # booting: nothing listens
+
+    @property
+    def host(self) -> str:
+        return self.server.host
+
+    @property
+    def port(self) -> int:
+        return self.server.port
+
+    @property
+    def connections(self) -> int:
+        return self.server.accepted
 
     # --- fault knobs ---------------------------------------------------------------------------------
     @property
@@ -153,48 +145,29 @@ class EmsconEmulator:
 
     # --- server --------------------------------------------------------------------------------------
     def start(self) -> str:
-        server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        server.bind((self.host, self.port))
-        server.listen(8)
-        server.settimeout(0.2)
-        self._server = server
-        self.port = server.getsockname()[1]
         self._stop.clear()
-        threading.Thread(target=self._accept, name="emscon-accept", daemon=True).start()
+        address = self.server.start()
         threading.Thread(target=self._monitor, name="emscon-beam", daemon=True).start()
-        return f"{self.host}:{self.port}"
+        return address
 
     def stop(self) -> None:
         self._stop.set()
-        if self._server is not None:
-            self._server.close()
-            self._server = None
+        self.server.stop()
         with self._lock:
-            sessions, self._sessions = self._sessions, []
-        for session in sessions:
-            session.close()
+            self._sessions = []
 
-    def _accept(self) -> None:
-        while not self._stop.is_set():
-            server = self._server
-            if server is None:
-                return
-            try:
-                sock, _ = server.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            if time.monotonic() < self._booting_until:
-                sock.close()  # still booting: nothing listens behind the port yet
-                continue
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            session = _Session(self, sock)
-            with self._lock:
-                self._sessions.append(session)
-                self.connections += 1
-            threading.Thread(target=session.run, name="emscon-session", daemon=True).start()
+    def reset_connections(self) -> None:
+        """Reset every connection (the tracker keeps its state, unlike :meth:`restart`)."""
+        self.server.reset_connections()
+
+    def _serve(self, conn: Connection) -> None:
+        session = _Session(self, conn)
+        with self._lock:
+            self._sessions.append(session)
+        try:
+            session.run()
+        finally:
+            self._forget(session)
 
     def _forget(self, session: _Session) -> None:
         with self._lock:
