@@ -13,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -32,6 +32,7 @@ from calsvc_protocols.ur.rtde import (
 from calsvc_protocols.ur.rtde_types import NOT_FOUND
 
 from calsvc.errors import DeviceError, DeviceTimeout, ProtocolError
+from calsvc.transport import LineClient, LinkClosed
 from calsvc_ur.transport import ConnectionClosed, Connector, Transport
 
 T = TypeVar("T")
@@ -219,58 +220,33 @@ class RTDELink:
 
 
 class DashboardLink:
+    """The dashboard server: ASCII lines on TCP, a ``calsvc.transport.LineClient``. A failed exchange
+    (timeout, lost connection) closes the connection, so a late reply can never be taken for the
+    answer to the next command, and is tried once more on a new one."""
+
     def __init__(self, connector: Connector, host: str, port: int, timeout: float) -> None:
-        self.connector, self.host, self.port, self.timeout = connector, host, port, timeout
-        self.transport: Transport | None = None
-        self.lines = dashboard.LineBuffer()
-        self.pending: list[str] = []
+        self.client = LineClient(lambda: connector(host, port, timeout), timeout=timeout, retries=1,
+                                 name="dashboard", on_connect=self._greeted)
+
+    @staticmethod
+    def _greeted(next_line: Callable[[], str]) -> None:
+        greeting = next_line()
+        if not greeting.startswith("Connected"):
+            raise LinkClosed(f"unexpected dashboard greeting {greeting!r}")
 
     def open(self) -> None:
-        self.close()
-        self.transport = self.connector(self.host, self.port, self.timeout)
-        self.lines = dashboard.LineBuffer()
-        self.pending = []
-        greeting = self._line()
-        if not greeting.startswith("Connected"):
-            self.close()
-            raise ProtocolError(f"unexpected dashboard greeting {greeting!r}")
+        self.client.open()
 
     def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
-            self.transport = None
-
-    def _line(self) -> str:
-        assert self.transport is not None
-        deadline = time.monotonic() + self.timeout
-        while not self.pending:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise DeviceTimeout(f"no dashboard reply within {self.timeout:.1f} s")
-            try:
-                self.pending += self.lines.feed(self.transport.recv(left))
-            except CodecError as exc:
-                raise ProtocolError(f"dashboard: {exc}") from exc
-        return self.pending.pop(0)
+        self.client.close()
 
     def request(self, command: str, argument: str = "") -> str:
-        """One reply line. A timed-out exchange closes the connection, so a late reply can never be
-        taken for the answer to the next command; a lost connection is reopened once."""
-        for attempt in (0, 1):
-            try:
-                if self.transport is None:
-                    self.open()
-                assert self.transport is not None
-                self.transport.send(dashboard.encode_command(command, argument))
-                return self._line()
-            except DeviceTimeout:
-                self.close()
-                raise
-            except ConnectionClosed:
-                self.close()
-                if attempt:
-                    raise
-        raise AssertionError("unreachable")
+        """One reply line."""
+        try:
+            line = dashboard.encode_command(command, argument).decode("ascii").rstrip("\n")
+        except CodecError as exc:
+            raise ProtocolError(f"dashboard: {exc}") from exc
+        return self.client.ask(line)
 
 
 def send_script(connector: Connector, host: str, port: int, timeout: float, script: str) -> None:
