@@ -105,7 +105,7 @@ class Daemon:
         self._state_thread.start()
         self._status_line = self.status_line()
         self.notifier.ready(status=self._status_line)
-        log.info("calsvc daemon serving cells %s", ", ".join(self.cells))
+        log.info("calsvc daemon serving cells: %s", self._status_line)  # a faulted cell shows its reason
         return self
 
     def stop(self) -> None:

@@ -129,3 +129,18 @@ def test_worlds_get_refuses_unknown_names_and_the_world_names_unknown_devices() 
     assert inst.instrument == "romer"
     with pytest.raises(NotSupported, match="no marker 'smr'"):
         inst.measure(["smr"])
+
+
+def test_a_world_an_emulator_refuses_faults_the_cell_with_the_reason(tmp_path: Path) -> None:
+    cell = {"robot": {"driver": "sim"}, "instruments": [{"driver": "romer", "port": "${emulator:romer}"}],
+            "model": {"robot": "irb120"}, "sim": {"preset": "irb120", "emulators": {"romer": {}}}}
+    cfg = config({"small": cell})
+    runtime = CellRuntime("small", cfg.cells["small"], Journal(tmp_path / "j.sqlite"), tmp_path, lambda *a: None,
+                          registry())
+    try:
+        runtime.open()
+        assert runtime.devices is None
+        assert runtime.state() == ("fault", "simulation: ValueError: the world has no instrument 'romer' (it has at960)")
+    finally:
+        runtime.close()
+        worlds.remove("small")

@@ -29,6 +29,7 @@ class S3Emulator:
     """
 
     name: ClassVar[str] = "abb-s3"
+    default_cell: ClassVar[str] = "motta"
 
     def __init__(
         self,

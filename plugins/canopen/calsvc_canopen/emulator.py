@@ -129,6 +129,7 @@ class CanopenEncoderEmulator:
     """CiA 406 encoder nodes for the joints of ``world`` on a virtual or UDP-multicast CAN bus."""
 
     name: ClassVar[str] = "canopen-encoders"
+    default_cell: ClassVar[str] = "motta"
 
     def __init__(
         self,

@@ -29,6 +29,7 @@ COMMANDS_OK = {"TimelinePlay", "TimelineStop", "LiveMode", "EditMode", "UnitsToM
 
 class NatNetEmulator:
     name: ClassVar[str] = "optitrack"
+    default_cell: ClassVar[str] = "ensta-ur10e"
 
     def __init__(
         self,
