@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     start.set_defaults(func=run_start)
     for verb, helptext in (("watch", "live progress and error figures"), ("pause", "pause at the next pose"),
                            ("resume", "resume a paused campaign"), ("abort", "abort (stops the robot)"),
-                           ("list", "every campaign of the cell"), ("export", "write the observation CSVs")):
+                           ("list", "every campaign of the cell"), ("export", "write the observation CSVs"),
+                           ("results", "figures, skipped poses with reasons, the result directory")):
         v = csub.add_parser(verb, help=helptext)
         _client_args(v)
         if verb != "list":
@@ -59,6 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             v.add_argument("--out", type=Path, default=Path("."), help="directory for <id>-calibration.csv etc.")
             v.add_argument("--instrument", help="instrument (default: the first)")
             v.add_argument("--journal", type=Path, help="read a journal file directly instead of asking the daemon")
+        if verb == "results":
+            v.add_argument("--poses", action="store_true", help="list every pose, not only the skipped ones")
         v.set_defaults(func=run_verb)
 
     d = sub.add_parser("demo", help="the whole job on emulated devices: ABB IRB2000 + ROMER (default), or an "
@@ -346,6 +349,8 @@ def run_verb(args: argparse.Namespace) -> int:
             return 0 if final.status == "done" else 1
         if args.verb == "export":
             return _export(client, args)
+        if args.verb == "results":
+            return _results(client, args)
         suffix = {"pause": keys.CAMPAIGN_PAUSE, "resume": keys.CAMPAIGN_RESUME, "abort": keys.CAMPAIGN_ABORT}[args.verb]
         request = CampaignAbort(campaign=args.campaign) if args.verb == "abort" else CampaignRef(campaign=args.campaign)
         info = client.call(suffix, request, CampaignInfo, timeout=max(args.timeout, 35.0))
@@ -377,6 +382,30 @@ def _export(client: Client, args: argparse.Namespace) -> int:
             print(f"{pose_set}: {path}")
         if not written:
             print(f"campaign {res.campaign.id} has no observations yet")
+    return 0
+
+
+def _results(client: Client, args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from calsvc.bus import keys
+    from calsvc.bus.messages import CampaignResults, ResultsRequest
+
+    res = client.call(keys.CAMPAIGN_RESULTS, ResultsRequest(campaign=args.campaign), CampaignResults)
+    if args.json:
+        _print_json(res)
+        return 0
+    print_summary(res.campaign, Console())
+    shown = [p for p in res.poses if args.poses or p.status == "skipped"]
+    for pose in shown:
+        where = pose.set + (f"/{pose.region}" if pose.region else "")
+        print(f"pose {pose.idx:4d} {where:16s} {pose.status:9s} {pose.reason}".rstrip())
+    report = res.report or {}
+    if "identifiable" in report:
+        print(f"{report['identifiable']} of {report.get('candidates', '?')} parameters identifiable, "
+              f"condition number {report.get('condition_number', float('nan')):.3g}")
+    for warning in report.get("warnings", []):
+        print(f"warning: {warning}")
     return 0
 
 
