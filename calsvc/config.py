@@ -125,6 +125,9 @@ class MeasureConfig(_Model):
     remeasure: int = Field(default=2, ge=0, description="re-measurements of a rejected pose before skipping it")
     settle_timeout: float = Field(default=60.0, gt=0, description="seconds a move may take to settle")
     settle_delay: float = Field(default=0.0, ge=0, description="extra seconds to wait after settling")
+    device_timeout: float = Field(
+        default=30.0, gt=0, le=3600, description="deadline of any one device call (move, read, measure, a "
+        "settle chunk): past it the device is declared faulted and the campaign pauses with the reason")
 
 
 class RetryConfig(_Model):
@@ -163,6 +166,16 @@ class SimConfig(_Model):
         return config
 
 
+class VerifyConfig(_Model):
+    """The verification phase after identification (targets from the campaign's verification plans)."""
+
+    mode: Literal["joints", "cartesian"] = Field(
+        default="joints", description="joints: corrected joint targets (IK on the calibrated model); cartesian: "
+        "filtered Cartesian targets, solved by the controller's nominal model")
+    nominal: bool = Field(default=True, description="also move to every target with the nominal model (the "
+                          "measured 'before'); ISO 9283 plans always run both")
+
+
 class CellConfig(_Model):
     robot: dict[str, Any] = Field(description="robot driver table: driver = NAME plus the plugin's fields")
     instruments: list[dict[str, Any]] = Field(min_length=1, description="instrument driver tables")
@@ -172,7 +185,11 @@ class CellConfig(_Model):
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     measure: MeasureConfig = Field(default_factory=MeasureConfig)
     retries: RetryConfig = Field(default_factory=RetryConfig)
+    verify: VerifyConfig = Field(default_factory=VerifyConfig)
     sim: SimConfig | None = None
+    auto_resume: bool = Field(
+        default=False, description="resume this cell's unfinished campaign by itself when the daemon starts "
+        "(after a restart or a reboot); default: it waits, paused, for `calsvc campaign resume`")
 
 
 class Config(_Model):
