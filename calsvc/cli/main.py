@@ -36,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "design": ("calsvc.cli.design", "choose calibration poses (D-optimal / O1-O5) and predict the accuracy"),
     "compensate": ("calsvc.cli.compensate", "corrected joint / filtered Cartesian targets from a calibrated model"),
     "regional": ("calsvc.cli.regional", "non-parametric regional calibration: per-region TCP offsets"),
+    "console": ("calsvc.cli.console", "the operator console: a web app on the mesh (live campaigns, role controls)"),
 }
 
 COMMAND_MODULES = [
@@ -48,7 +49,6 @@ COMMAND_MODULES = [
     "calsvc.cli.design",
     "calsvc.cli.compensate",
     "calsvc.cli.regional",
-    "calsvc.cli.console",
 ]
 """Every command module. One whose commands are not in ``COMMANDS`` is imported eagerly (slow but correct)."""
 
