@@ -313,3 +313,19 @@ def test_a_slow_client_is_dropped_and_the_publisher_never_waits() -> None:
 
     received, slow_left, dropped, other = asyncio.run(scenario())
     assert received == QUEUE + 50 and dropped and slow_left == 1 and other == 0  # only the end-of-stream marker left
+
+
+def test_the_event_stream_carries_the_cells_publications(users_file: Path, tmp_path: Path) -> None:
+    hub = Hub()
+    app = build_app(Console(users_file=users_file, mesh=RecordingMesh(), hub=hub, reports=Reports(tmp_path)))
+    with TestClient(app, follow_redirects=False) as client:  # the lifespan binds the hub to the app's loop
+        sign_in(client, "victor")
+        with client.stream("GET", "/api/events?cell=motta") as stream:
+            assert stream.headers["content-type"].startswith("text/event-stream")
+            lines = stream.iter_lines()
+            assert next(lines) == "retry: 2000" and next(lines) == "event: hello"
+            hub.publish_threadsafe(Event("cell-b", "progress", json.dumps({"campaign": "b-1", "done": 1})))
+            hub.publish_threadsafe(Event("motta", "progress", json.dumps({"campaign": "m-1", "done": 2})))
+            got = [line for line in (next(lines) for _ in range(6)) if line.startswith(("event:", "data:"))]
+            assert got[-2:] == ["event: progress", 'data: {"campaign": "m-1", "done": 2}']  # cell-b filtered out
+    assert hub.history["m-1"][0]["done"] == 2 and hub.subscribers == set()

@@ -286,8 +286,9 @@ async def results_page(request: Request, session: Session) -> Response:
         note = (f"the result directory {info.result_dir} is on the daemon's host and not reachable from the console's; "
                 "run the console on the cell PC (or mount the state directory at the same path) for the report and "
                 "downloads")
-    stats = statistics_table(res.report) if res.report and "statistics" in res.report else ""
     report = f"/cells/{cell}/campaigns/{cid}/report.html" if reachable is not None else None
+    # Without the report (its first table is this one), the statistics the daemon sent over the bus.
+    stats = statistics_table(res.report) if report is None and res.report and "statistics" in res.report else ""
     return HTMLResponse(pages.results(session, cell, info, files, report, note, stats))
 
 
@@ -495,9 +496,15 @@ async def events(request: Request) -> Response:
                 except TimeoutError:
                     yield ": keepalive\n\n"
                     continue
-                if event is DROPPED:
+                # Whatever else is queued goes out in the same write: fewer, larger writes under load.
+                batch = [event]
+                while not sub.queue.empty() and len(batch) < 64:
+                    batch.append(sub.queue.get_nowait())
+                chunk = "".join(f"event: {e.kind}\ndata: {e.data}\n\n" for e in batch if e is not DROPPED)
+                if chunk:
+                    yield chunk
+                if DROPPED in batch:
                     return
-                yield f"event: {event.kind}\ndata: {event.data}\n\n"
         finally:
             hub.unsubscribe(sub)
 

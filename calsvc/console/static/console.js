@@ -197,11 +197,12 @@ function chart(svg, points, after) {
     for (const p of pts) nodes.push(s("circle", {class: "dot " + cls, cx: x(p.done), cy: y(p.live_error[key]), r: 2.5}));
   }
   if (after) {
-    for (const [set, st] of Object.entries(after)) {
-      nodes.push(s("line", {class: "after " + set, x1: L, x2: W - R, y1: y(st.mean), y2: y(st.mean)}),
-                 s("text", {class: "tick after-label", x: W - R - 4, y: y(st.mean) - 4, "text-anchor": "end"},
-                   `after, ${set}: mean ${mm(st.mean)} mm`));
-    }
+    Object.entries(after).forEach(([set, st], i) => {
+      nodes.push(s("line", {class: "after set-" + i, x1: L, x2: W - R, y1: y(st.mean), y2: y(st.mean)}),
+                 s("line", {class: "after set-" + i, x1: W - R - 250, x2: W - R - 225, y1: T + 10 + 16 * i, y2: T + 10 + 16 * i}),
+                 s("text", {class: "legend after-label set-" + i, x: W - R - 218, y: T + 14 + 16 * i},
+                   `after identification, ${set}: mean ${mm(st.mean)} mm`));
+    });
   }
   nodes.push(s("text", {x: L + 8, y: T + 14, class: "legend mean"}, "● nominal mean"),
              s("text", {x: L + 130, y: T + 14, class: "legend max"}, "● nominal max"));
@@ -233,7 +234,7 @@ function campaignPage() {
   };
   const drawErrors = (stats, live) => {
     const rows = [];
-    if (live) rows.push(el("tr", {}, el("td", {}, "calibration so far"), el("td", {}, "nominal"),
+    if (live && !stats) rows.push(el("tr", {}, el("td", {}, "calibration so far"), el("td", {}, "nominal"),
       el("td", {class: "num"}, mm(live.mean)), el("td", {class: "num"}, mm(live.max)), el("td", {class: "num"}, live.count)));
     for (const [set, phases] of Object.entries(stats || {})) {
       for (const phase of ["before", "after"]) if (phases[phase]) rows.push(el("tr", {class: "final"}, el("td", {}, set),
@@ -249,7 +250,8 @@ function campaignPage() {
   };
   const drawFaults = (devices) => {
     const items = faults.map((f) => el("li", {class: "fault"}, f));
-    for (const d of devices || []) if (!["connected", "idle", "ok", "ready"].includes(d.state)) {
+    // Device states (calsvc.plugins): robots idle/moving/stopped/fault/disconnected, instruments ready/busy/fault/...
+    for (const d of devices || []) if (["fault", "disconnected", "error"].includes(d.state) || d.message) {
       items.push(el("li", {class: "fault"}, `${d.name} (${d.driver}): ${d.state}${d.message ? " — " + d.message : ""}`));
     }
     $("faults").replaceChildren(...(items.length ? items : [el("li", {class: "muted"}, "none")]));
