@@ -329,3 +329,31 @@ def test_the_event_stream_carries_the_cells_publications(users_file: Path, tmp_p
             got = [line for line in (next(lines) for _ in range(6)) if line.startswith(("event:", "data:"))]
             assert got[-2:] == ["event: progress", 'data: {"campaign": "m-1", "done": 2}']  # cell-b filtered out
     assert hub.history["m-1"][0]["done"] == 2 and hub.subscribers == set()
+
+
+def test_tls_serves_https_with_secure_cookies(users_file: Path, tmp_path: Path) -> None:
+    import http.client
+    import shutil
+    import ssl
+    import subprocess
+    import urllib.request
+
+    from calsvc.console.server import Server, bind
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (to make a test certificate)")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=127.0.0.1",
+                    "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", str(key), "-out", str(cert)],
+                   check=True, capture_output=True)
+    console = Console(users_file=users_file, mesh=RecordingMesh(), hub=Hub(), reports=Reports(tmp_path), secure=True)
+    server = Server(console, bind("127.0.0.1:0"), cert, key).start()
+    try:
+        assert server.url.startswith("https://127.0.0.1:")
+        context = ssl.create_default_context(cafile=str(cert))
+        with urllib.request.urlopen(server.url + "/login", context=context, timeout=10) as r:
+            assert r.status == 200 and "Secure" in r.headers["set-cookie"] and "HttpOnly" in r.headers["set-cookie"]
+        with pytest.raises((OSError, http.client.HTTPException)):  # no plain HTTP on the TLS port
+            urllib.request.urlopen(server.url.replace("https", "http") + "/login", timeout=10)
+    finally:
+        server.stop()

@@ -199,8 +199,8 @@ function chart(svg, points, after) {
   if (after) {
     Object.entries(after).forEach(([set, st], i) => {
       nodes.push(s("line", {class: "after set-" + i, x1: L, x2: W - R, y1: y(st.mean), y2: y(st.mean)}),
-                 s("line", {class: "after set-" + i, x1: W - R - 250, x2: W - R - 225, y1: T + 10 + 16 * i, y2: T + 10 + 16 * i}),
-                 s("text", {class: "legend after-label set-" + i, x: W - R - 218, y: T + 14 + 16 * i},
+                 s("line", {class: "after set-" + i, x1: L + 262, x2: L + 287, y1: T + 10 + 16 * i, y2: T + 10 + 16 * i}),
+                 s("text", {class: "legend after-label set-" + i, x: L + 293, y: T + 14 + 16 * i},
                    `after identification, ${set}: mean ${mm(st.mean)} mm`));
     });
   }
