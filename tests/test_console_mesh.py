@@ -1,0 +1,79 @@
+"""The console on the site mesh (the shipped router with TLS, user/password and the role ACL, two cell
+daemons; the fixture of tests/test_zenoh_mesh.py) with its own zenoh credentials per role: reads and
+live updates on the viewer's, controls on the operator's, and the router's ACL still applies to it."""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+pytest.importorskip("starlette")
+from starlette.testclient import TestClient  # noqa: E402
+
+from calsvc.console.app import Console, build_app  # noqa: E402
+from calsvc.console.hub import Hub  # noqa: E402
+from calsvc.console.mesh import Mesh as ConsoleMesh  # noqa: E402
+from calsvc.console.results import Reports  # noqa: E402
+from tests.console_support import USERS, write_users  # noqa: E402
+from tests.test_zenoh_mesh import CELLS, Mesh, mesh  # noqa: E402, F401
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def sign_in(client: TestClient, name: str) -> str:
+    form = client.get("/login")
+    token = re.search(r'name="csrf" value="([^"]+)"', form.text).group(1)  # type: ignore[union-attr]
+    r = client.post("/login", content=f"csrf={token}&user={name}&password={USERS[name][1]}",
+                    headers={"content-type": "application/x-www-form-urlencoded"})
+    assert r.status_code == 303
+    return re.search(r'name="csrf" content="([^"]+)"', client.get("/").text).group(1)  # type: ignore[union-attr]
+
+
+def console_on(mesh: Mesh, roles: dict[str, str], tmp: Path) -> tuple[Console, Any]:
+    hub = Hub()
+    link = ConsoleMesh({role: mesh.client_config(user) for role, user in roles.items()}, hub, timeout=5.0)
+    console = Console(users_file=write_users(tmp / "users.txt"), mesh=link, hub=hub, reports=Reports(tmp / "cache"))
+    return console, link
+
+
+def test_console_with_credentials_per_role(mesh: Mesh, tmp_path: Path) -> None:
+    console, link = console_on(mesh, {"operator": "operator", "viewer": "viewer"}, tmp_path)
+    try:
+        with TestClient(build_app(console), follow_redirects=False) as client:
+            link.start_live()  # the viewer session's subscriptions: calsvc/*/state etc., as the ACL grants them
+            csrf = sign_in(client, "olga")
+            cells = client.get("/api/cells").json()["cells"]
+            assert [c["cell"] for c in cells] == list(CELLS) and all(c["state"]["state"] for c in cells)
+            deadline = time.monotonic() + 10
+            while set(console.hub.states) != set(CELLS):
+                assert time.monotonic() < deadline, f"live states of {sorted(console.hub.states)} only"
+                time.sleep(0.05)
+            start = {"plan": "random", "count": 30, "validation": 0, "identify": False}
+            r = client.post("/api/cells/cell-a/campaigns", json=start, headers={"x-csrf-token": csrf})
+            assert r.status_code == 200, r.text
+            cid = r.json()["id"]
+            stop = client.post("/api/estop", json={"cells": ["cell-a"]}, headers={"x-csrf-token": csrf})
+            assert stop.status_code == 200 and "robot stopped" in stop.json()["cells"][0]["message"]
+            abort = client.post(f"/api/cells/cell-a/campaigns/{cid}/abort", headers={"x-csrf-token": csrf})
+            assert abort.status_code == 200 and abort.json()["status"] == "aborted"
+    finally:
+        link.close()
+
+
+def test_the_routers_acl_applies_to_the_console(mesh: Mesh, tmp_path: Path) -> None:
+    """A console given only the viewer's zenoh credentials cannot start a campaign, even for an operator."""
+    console, link = console_on(mesh, {"viewer": "viewer"}, tmp_path)
+    try:
+        with TestClient(build_app(console), follow_redirects=False) as client:
+            csrf = sign_in(client, "olga")
+            assert client.get("/api/cells/cell-b/campaigns").status_code == 200  # reads are granted
+            start = {"plan": "random", "count": 5, "validation": 0}
+            r = client.post("/api/cells/cell-b/campaigns", json=start, headers={"x-csrf-token": csrf})
+            assert r.status_code == 504 and "access control" in r.json()["error"], r.text
+            assert all(c["status"] != "running" for c in client.get("/api/cells/cell-b/campaigns").json()["campaigns"])
+    finally:
+        link.close()
