@@ -33,14 +33,14 @@ def sign_in(client: TestClient, name: str) -> str:
     return re.search(r'name="csrf" content="([^"]+)"', client.get("/").text).group(1)  # type: ignore[union-attr]
 
 
-def console_on(mesh: Mesh, roles: dict[str, str], tmp: Path) -> tuple[Console, Any]:
+def console_on(site: Mesh, roles: dict[str, str], tmp: Path) -> tuple[Console, Any]:
     hub = Hub()
-    link = ConsoleMesh({role: mesh.client_config(user) for role, user in roles.items()}, hub, timeout=5.0)
+    link = ConsoleMesh({role: site.client_config(user) for role, user in roles.items()}, hub, timeout=5.0)
     console = Console(users_file=write_users(tmp / "users.txt"), mesh=link, hub=hub, reports=Reports(tmp / "cache"))
     return console, link
 
 
-def test_console_with_credentials_per_role(mesh: Mesh, tmp_path: Path) -> None:
+def test_console_with_credentials_per_role(mesh: Mesh, tmp_path: Path) -> None:  # noqa: F811 (the fixture)
     console, link = console_on(mesh, {"operator": "operator", "viewer": "viewer"}, tmp_path)
     try:
         with TestClient(build_app(console), follow_redirects=False) as client:
@@ -64,7 +64,7 @@ def test_console_with_credentials_per_role(mesh: Mesh, tmp_path: Path) -> None:
         link.close()
 
 
-def test_the_routers_acl_applies_to_the_console(mesh: Mesh, tmp_path: Path) -> None:
+def test_the_routers_acl_applies_to_the_console(mesh: Mesh, tmp_path: Path) -> None:  # noqa: F811
     """A console given only the viewer's zenoh credentials cannot start a campaign, even for an operator."""
     console, link = console_on(mesh, {"viewer": "viewer"}, tmp_path)
     try:
