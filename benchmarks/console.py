@@ -1,12 +1,12 @@
 """Console benchmark: does a console with many open pages slow a campaign down?
 
 A daemon on the abb-s3 + romer serial emulators (zero-time motion) runs the same random campaign
-three times while `calsvc console` (its own process, a zenoh client) serves: no page, N pages that
+three ways (``--repeat`` rounds, interleaved) while `calsvc console` (its own process, a zenoh client) serves: no page, N pages that
 read their live stream, and N pages that never read it (they are dropped once their queue is full).
 The pages are SSE streams opened by a third process. Prints per-pose time (the daemon's own figure,
 Progress.pose_seconds: median and p95) and the wall time per pose, and what the console delivered.
 
-    .venv/bin/python benchmarks/console.py [--poses 150] [--clients 50]
+    .venv/bin/python benchmarks/console.py [--poses 150] [--clients 50] [--repeat 2]
 """
 
 from __future__ import annotations
@@ -96,6 +96,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--poses", type=int, default=150)
     parser.add_argument("--clients", type=int, default=50)
+    parser.add_argument("--repeat", type=int, default=2, help="rounds of the three runs, interleaved (machine noise)")
     args = parser.parse_args()
 
     import zenoh
@@ -123,8 +124,8 @@ def main() -> int:
     try:
         line = console.stderr.readline() if console.stderr else ""  # "calsvc console on http://..."
         assert "calsvc console on" in line, line
-        runs = (("no page", 0, True), (f"{args.clients} pages reading", args.clients, True),
-                (f"{args.clients} pages not reading", args.clients, False), ("no page (again)", 0, True))
+        runs = [("no page", 0, True), (f"{args.clients} pages reading", args.clients, True),
+                (f"{args.clients} pages not reading", args.clients, False)] * args.repeat
         for label, count, read in runs:
             pages = None
             if count:

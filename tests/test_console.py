@@ -357,3 +357,23 @@ def test_tls_serves_https_with_secure_cookies(users_file: Path, tmp_path: Path) 
             urllib.request.urlopen(server.url.replace("https", "http") + "/login", timeout=10)
     finally:
         server.stop()
+
+
+def test_repeated_failed_sign_ins_lock_the_name(console: tuple[TestClient, RecordingMesh],
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    import calsvc.console.app as app_module
+
+    monkeypatch.setattr(app_module, "LOCK_FAILURES", 2)
+    client, _ = console
+    post = {"content-type": "application/x-www-form-urlencoded"}
+
+    def attempt(password: str) -> int:
+        token = re.search(r'name="csrf" value="([^"]+)"', client.get("/login").text).group(1)  # type: ignore[union-attr]
+        return client.post("/login", content=f"csrf={token}&user=olga&password={password}", headers=post).status_code
+
+    assert [attempt("wrong-1"), attempt("wrong-2")] == [401, 401]
+    assert attempt(USERS["olga"][1]) == 429  # locked: even the right password waits out the window
+    assert client.get("/api/cells").status_code == 401
+    sign_in(client, "victor")  # other names are not locked
+    monkeypatch.setattr(app_module, "LOCK_WINDOW", 0.0)
+    assert attempt(USERS["olga"][1]) == 303

@@ -18,8 +18,10 @@ import argparse
 import asyncio
 import json
 import logging
+import re
 import secrets
 import tempfile
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +58,8 @@ from calsvc.console.users import User, UsersFileError, load_users, verify_passwo
 log = logging.getLogger("calsvc.console")
 STATIC = Path(__file__).with_name("static")
 KEEPALIVE = 15.0  # seconds between SSE comments on a quiet stream
+USERS_CHECK = 2.0  # seconds between looks at the users file
+LOCK_FAILURES, LOCK_WINDOW = 5, 60.0  # failed sign-ins of one name that lock it for the rest of the window
 HTTP_OF = {"bad_request": 400, "invalid": 400, "not_found": 404, "conflict": 409, "unavailable": 503,
            "failed": 502, "no_reply": 504}
 CSP = ("default-src 'self'; img-src 'self' data:; script-src 'self'; style-src 'self'; connect-src 'self'; "
@@ -83,7 +87,30 @@ class Console:
 
     def __post_init__(self) -> None:
         self.sessions = Sessions()
+        self.failures: dict[str, list[float]] = {}  # user name -> times of failed sign-ins
+        self._checked = 0.0
         self.reload_users()
+
+    def check_users(self) -> None:
+        """At most every USERS_CHECK seconds: pick up changes of the users file."""
+        now = time.monotonic()
+        if now - self._checked >= USERS_CHECK:
+            self._checked = now
+            self.reload_users()
+
+    def locked(self, name: str) -> bool:
+        """Too many failed sign-ins for this name lately (LOCK_FAILURES within LOCK_WINDOW s)."""
+        now = time.monotonic()
+        recent = [t for t in self.failures.get(name, []) if now - t < LOCK_WINDOW]
+        self.failures[name] = recent
+        if not recent:
+            self.failures.pop(name, None)
+        return len(recent) >= LOCK_FAILURES
+
+    def failed(self, name: str) -> None:
+        if len(self.failures) > 10000:  # names are attacker-chosen: bound the table
+            self.failures.clear()
+        self.failures.setdefault(name, []).append(time.monotonic())
 
     def reload_users(self) -> None:
         """Re-read the users file when it changed; a removed user or a changed role signs out."""
@@ -113,7 +140,9 @@ def _console(request: Request) -> Console:
 
 
 def _session(request: Request) -> Session | None:
-    return _console(request).sessions.get(request.cookies.get(COOKIE))
+    console = _console(request)
+    console.check_users()
+    return console.sessions.get(request.cookies.get(COOKIE))
 
 
 def _origin_ok(request: Request) -> bool:
@@ -217,13 +246,19 @@ async def login_post(request: Request) -> Response:
         return _login_page(request, "the sign-in form expired; try again", 403, next_url)
     await anyio.to_thread.run_sync(console.reload_users)
     assert console.users is not None
-    user = console.users.get(form.get("user", ""))
+    name = form.get("user", "")[:64]
+    if console.locked(name):
+        log.warning("sign-in of %r refused: %d failures within %g s", name, LOCK_FAILURES, LOCK_WINDOW)
+        return _login_page(request, f"too many failed sign-ins for {name}: wait a minute", 429, next_url)
+    user = console.users.get(name)
     password = form.get("password", "")
     ok = await anyio.to_thread.run_sync(lambda: verify_password(user, password))
     if not ok or user is None:
+        console.failed(name)
         await asyncio.sleep(0.5)
-        log.warning("sign-in refused for %r", form.get("user", "")[:64])
+        log.warning("sign-in refused for %r", name)
         return _login_page(request, "wrong user name or password", 401, next_url)
+    console.failures.pop(name, None)
     sid, _session = console.sessions.create(user.name, user.role)
     log.info("%s signed in (%s)", user.name, user.role)
     response = RedirectResponse(next_url, status_code=303)
@@ -328,6 +363,21 @@ async def result_file(request: Request) -> Response:
     if path is None:
         return PlainTextResponse(f"campaign {cid}: {name} is not available here", status_code=404)
     return FileResponse(path, media_type=FILES[name], filename=f"{cid}-{name}")
+
+
+FIGURE = re.compile(r"^report-[a-z0-9-]+\.png$")
+
+
+async def report_figure(request: Request) -> Response:
+    """A figure of a rendered report (its caption links the PNG beside the HTML)."""
+    if _session(request) is None:
+        return PlainTextResponse("sign in first", status_code=401)
+    cell, cid, name = (_name(request.path_params["cell"]), _name(request.path_params["campaign"]),
+                       request.path_params["name"])
+    path = _console(request).reports.cache / cell / cid / name
+    if not FIGURE.match(name) or not path.is_file():
+        return PlainTextResponse(f"no such figure: {name}", status_code=404)
+    return FileResponse(path, media_type="image/png")
 
 
 # --- JSON API -----------------------------------------------------------------------------------
@@ -551,7 +601,7 @@ def build_app(console: Console) -> Starlette:
         Route("/logout", logout, methods=["POST"]), Route("/healthz", health),
         Route("/", cells_page), Route(cell, campaigns_page), Route(one, campaign_page),
         Route(one + "/results", results_page), Route(one + "/report.html", report_html),
-        Route(one + "/files/{name}", result_file),
+        Route(one + "/files/{name}", result_file), Route(one + "/{name}", report_figure),
         Route("/api/cells", api_cells), Route("/api" + cell + "/campaigns", api_campaigns, methods=["GET"]),
         Route("/api" + cell + "/campaigns", api_start, methods=["POST"]),
         Route("/api" + one, api_campaign), Route("/api" + one + "/{verb}", api_control, methods=["POST"]),
