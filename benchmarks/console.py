@@ -1,10 +1,12 @@
 """Console benchmark: does a console with many open pages slow a campaign down?
 
 A daemon on the abb-s3 + romer serial emulators (zero-time motion) runs the same random campaign
-three ways (``--repeat`` rounds, interleaved) while `calsvc console` (its own process, a zenoh client) serves: no page, N pages that
-read their live stream, and N pages that never read it (they are dropped once their queue is full).
-The pages are SSE streams opened by a third process. Prints per-pose time (the daemon's own figure,
-Progress.pose_seconds: median and p95) and the wall time per pose, and what the console delivered.
+three ways while `calsvc console` (its own process, a zenoh client) serves: no page, N pages that
+read their live stream, and N pages that never read it (the console drops a page once its queue is
+full; until then the kernel's socket buffers take what it writes). The pages are SSE streams opened
+by a third process. ``--repeat`` rounds of the three, interleaved, show the machine's own noise.
+Prints per-pose time (the daemon's own figure, Progress.pose_seconds: median and p95), the wall
+time per pose, the CPU time the console and the pages used, and what the streams carried.
 
     .venv/bin/python benchmarks/console.py [--poses 150] [--clients 50] [--repeat 2]
 """
