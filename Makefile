@@ -4,9 +4,10 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 PLUGINS := $(wildcard plugins/*/pyproject.toml)
 
-# Debian packages some tests drive: headless Chromium (the HTML report) and systemd-analyze
-# (the unit file). Installed when missing and we are root with apt; elsewhere those tests say why.
-SYSTEM_PACKAGES := chromium:chromium systemd-analyze:systemd
+# Debian packages some tests drive: headless Chromium (the HTML report; with chromedriver, the
+# console) and systemd-analyze (the unit file). Installed when missing and we are root with apt;
+# elsewhere those tests say why.
+SYSTEM_PACKAGES := chromium:chromium chromedriver:chromium-driver systemd-analyze:systemd
 
 .PHONY: setup system-deps demo test lint clean bench
 
@@ -14,8 +15,16 @@ $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip setuptools wheel
 
-setup: $(BIN)/activate
-	$(BIN)/pip install -q -e ".[dev]" -e ./protocols $(foreach p,$(PLUGINS),-e "./$(dir $(p))[test]")
+# Editable installs: only a changed pyproject.toml (dependencies, entry points) needs pip again, so a
+# second `make setup` / `make demo` / `make test` starts in a second. `make clean` (or touch a
+# pyproject.toml) forces it.
+STAMP := $(VENV)/.setup-stamp
+
+setup: $(STAMP)
+
+$(STAMP): $(BIN)/activate pyproject.toml protocols/pyproject.toml $(PLUGINS)
+	$(BIN)/pip install -q -e ".[dev,console]" -e ./protocols $(foreach p,$(PLUGINS),-e "./$(dir $(p))[test]")
+	touch $@
 
 demo: setup
 	$(BIN)/calsvc demo

@@ -83,6 +83,12 @@ class ModelConfig(_Model):
     robot: str | None = Field(default=None, description="bundled model name (see `calsvc robots`)")
     urdf: Path | None = Field(default=None, description="nominal URDF (with `tip`)")
     tip: str | None = Field(default=None, description="the frame the markers hang from")
+    level: Literal["auto", "nominal", "frame", "offsets", "geometric", "compliance", "cyclic"] = Field(
+        default="auto", description="model level identified after a campaign; auto: chosen by cross-validation")
+    folds: int = Field(default=5, ge=2, description="cross-validation folds of level = auto")
+    payload: float = Field(default=0.0, ge=0, description="kg at the tip: gravity torques of the compliance levels")
+    payload_com: tuple[float, float, float] = Field(default=(0.0, 0.0, 0.0),
+                                                    description="payload centre of mass in the tip frame (m)")
 
     @model_validator(mode="after")
     def _one_source(self) -> ModelConfig:
@@ -126,6 +132,9 @@ class MeasureConfig(_Model):
     remeasure: int = Field(default=2, ge=0, description="re-measurements of a rejected pose before skipping it")
     settle_timeout: float = Field(default=60.0, gt=0, description="seconds a move may take to settle")
     settle_delay: float = Field(default=0.0, ge=0, description="extra seconds to wait after settling")
+    device_timeout: float = Field(
+        default=30.0, gt=0, le=3600, description="deadline of any one device call (move, read, measure, a "
+        "settle chunk): past it the device is declared faulted and the campaign pauses with the reason")
 
 
 class RetryConfig(_Model):
@@ -146,6 +155,32 @@ class SimConfig(_Model):
     deterministic_noise: bool = Field(
         default=True, description="reseed the world's noise per (campaign seed, pose, repeat) so that a "
         "resumed campaign measures exactly what an uninterrupted one would")
+    instruments: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="instruments placed in the world besides the preset's (or replacing "
+        "one of its names): NAME -> {pose = {xyz, rpy}, noise = {kind, sigma, per_metre, angular_sigma, "
+        "max_range}, line_of_sight}, metres and radians (calsvc.sim.world.InstrumentSpec)")
+
+    def world_config(self) -> Any:
+        """The cell's WorldConfig: the preset, this seed and time scale, the placed instruments.
+
+        Raises pydantic's ValidationError for a bad placed instrument (the config check names it)."""
+        from calsvc.sim.cells import preset
+        from calsvc.sim.world import InstrumentSpec
+
+        config = preset(self.preset, seed=self.seed, time_scale=self.time_scale)
+        for name, spec in self.instruments.items():
+            config.instruments[name] = InstrumentSpec.model_validate(spec)
+        return config
+
+
+class VerifyConfig(_Model):
+    """The verification phase after identification (targets from the campaign's verification plans)."""
+
+    mode: Literal["joints", "cartesian"] = Field(
+        default="joints", description="joints: corrected joint targets (IK on the calibrated model); cartesian: "
+        "filtered Cartesian targets, solved by the controller's nominal model")
+    nominal: bool = Field(default=True, description="also move to every target with the nominal model (the "
+                          "measured 'before'); ISO 9283 plans always run both")
 
 
 class CellConfig(_Model):
@@ -163,7 +198,11 @@ class CellConfig(_Model):
         'a group (lengths, angles, joint-offsets, markers, base) or a parameter / prefix (joint2.q0, joint6.); '
         'e.g. {"joint-offsets": "2mrad", "markers": "1mm"}. Unset groups keep the defaults '
         "(lengths 1mm, angles 2mrad, joint-offsets 5mrad, markers 5mm, base free)")
+    verify: VerifyConfig = Field(default_factory=VerifyConfig)
     sim: SimConfig | None = None
+    auto_resume: bool = Field(
+        default=False, description="resume this cell's unfinished campaign by itself when the daemon starts "
+        "(after a restart or a reboot); default: it waits, paused, for `calsvc campaign resume`")
 
     @field_validator("priors")
     @classmethod
@@ -252,6 +291,16 @@ def _check_cell(reg: Registry, name: str, cell: CellConfig) -> str | None:
                 reg.get("emulator", emu)
             except PluginLoadError as exc:
                 return f"{_loc(loc + ('sim', 'emulators', emu))}: {exc}"
+        from calsvc.sim.world import InstrumentSpec
+
+        for inst_name, spec in cell.sim.instruments.items():
+            try:
+                InstrumentSpec.model_validate(spec)
+            except ValidationError as exc:
+                return _first_error(exc, loc + ("sim", "instruments", inst_name))
+        problem = _check_sim_instruments(name, cell)
+        if problem:
+            return problem
     try:
         chain = load_cell_model(cell).chain
     except ValueError as exc:
@@ -267,6 +316,26 @@ def _check_cell(reg: Registry, name: str, cell: CellConfig) -> str | None:
         if lo >= hi or lo * scale < joint.lower - 1e-9 or hi * scale > joint.upper + 1e-9:
             return (f"{where}: [{lo:g}, {hi:g}] must be an interval inside the model's limits "
                     f"[{joint.lower / scale:g}, {joint.upper / scale:g}]")
+    return None
+
+
+def _check_sim_instruments(name: str, cell: CellConfig) -> str | None:
+    """A ``sim`` instrument on the cell's own world must name one of the preset's instruments (caught
+    here rather than as a KeyError when a campaign starts)."""
+    from calsvc.sim.cells import preset
+
+    assert cell.sim is not None
+    world = cell.sim.world or name
+    known = [*preset(cell.sim.preset).instruments, *cell.sim.instruments]
+    for i, table in enumerate(cell.instruments):
+        if table.get("driver") != "sim" or table.get("world", world) != world:
+            continue
+        inst = table.get("instrument", "default")
+        if inst not in known:
+            where = _loc(("cells", name, "instruments", i, "instrument"))
+            given = "missing (it defaults to 'default')" if "instrument" not in table else f"{inst!r}"
+            return (f"{where}: {given}: the {cell.sim.preset!r} world has instruments {', '.join(known)}; "
+                    f'add instrument = "{known[0]}"')
     return None
 
 
@@ -311,7 +380,72 @@ def parse_config(data: dict[str, Any], source: str = "calsvc.toml", reg: Registr
         problem = _check_cell(reg, name, cell)
         if problem:
             raise ConfigError(f"{source}: {problem}")
+    problem = _bind_sim(config)
+    if problem:
+        raise ConfigError(f"{source}: {problem}")
     return config
+
+
+def sim_world_name(name: str, cell: CellConfig) -> str | None:
+    """The name under which cell ``name``'s simulated world is shared (None without a sim section)."""
+    return None if cell.sim is None else (cell.sim.world or name)
+
+
+def _bind_sim(config: Config) -> str | None:
+    """Bind every ``sim`` robot and instrument to a world that exists, filling in the defaults.
+
+    In a cell with a ``[sim]`` section, a ``sim`` device without ``world`` drives that cell's world,
+    and a ``sim`` instrument without ``instrument`` measures with the world's only instrument. A
+    world no cell creates, an instrument the world lacks, a world simulating another robot than the
+    cell's model: each is refused here, naming what exists, never left to make a meaningless run.
+    """
+    owners: dict[str, str] = {}
+    world_configs: dict[str, Any] = {}
+    for name, cell in config.cells.items():
+        world = sim_world_name(name, cell)
+        if world is None or cell.sim is None:
+            continue
+        if world in owners:
+            return (f"cells.{name}.sim.world: {world!r} is already the world of cells.{owners[world]} "
+                    "(two cells cannot share one simulated robot)")
+        owners[world] = name
+        world_configs[world] = cell.sim.world_config()
+    known = ", ".join(sorted(owners)) or "none: add a [cells.<name>.sim] section"
+    for name, cell in config.cells.items():
+        own = sim_world_name(name, cell)
+        tables: list[tuple[str, tuple[int | str, ...], dict[str, Any]]] = [("robot", ("robot",), cell.robot)]
+        tables += [("instrument", ("instruments", i), t) for i, t in enumerate(cell.instruments)]
+        for kind, where, table in tables:
+            if table.get("driver") != "sim":
+                continue
+            loc = ("cells", name) + where
+            world = table.get("world", own)
+            if world is None:
+                return (f"{_loc(loc)}: a sim {kind} needs a simulated world: add [cells.{name}.sim] "
+                        f"or name one with world = NAME (known: {known})")
+            if world not in world_configs:
+                return f"{_loc(loc + ('world',))}: no simulated world {world!r} (known: {known})"
+            wc = world_configs[world]
+            if kind == "robot" and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
+                return (f"{_loc(loc + ('world',))}: world {world!r} simulates an {wc.robot}, but the cell's "
+                        f"model is {cell.model.robot}")
+            if kind == "instrument":
+                instruments = sorted(wc.instruments)
+                chosen = table.get("instrument")
+                if chosen is None and len(instruments) != 1:
+                    return (f"{_loc(loc + ('instrument',))}: world {world!r} has instruments "
+                            f"{', '.join(instruments)}: name one")
+                if chosen is not None and chosen not in wc.instruments:
+                    return (f"{_loc(loc + ('instrument',))}: world {world!r} has no instrument {chosen!r} "
+                            f"(instruments: {', '.join(instruments)}; place one with "
+                            f"[cells.{name}.sim.instruments.{chosen}])")
+                table.setdefault("instrument", instruments[0])
+            table.setdefault("world", world)
+        wc = world_configs.get(own) if own is not None else None
+        if wc is not None and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
+            return (f"cells.{name}.sim.preset: preset {cell.sim.preset!r} simulates an {wc.robot}, "  # type: ignore[union-attr]
+                    f"but the cell's model is {cell.model.robot}")
+    return None
 
 
 def load_config(path: Path | str, reg: Registry | None = None) -> Config:

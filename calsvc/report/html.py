@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from calsvc.report import verification
 from calsvc.report.data import ResultData
 from calsvc.report.figures import FIGURES, MM, FigureSpec, to_png
 
@@ -44,9 +45,13 @@ def _table(head: list[str] | None, rows: list[list[str]], numeric_from: int = 1)
 def statistics_table(report: dict[str, Any]) -> str:
     rows = []
     for pose_set, phases in report["statistics"].items():
-        for phase in ("before", "after"):
+        for phase in ("before", "after", "residual"):
+            if phase not in phases:
+                continue
             st = phases[phase]
-            rows.append([html.escape(pose_set), phase, *(f"{st[k] * MM:.4f}" for k in ("mean", "rms", "max", "std")),
+            label = {"verification": {"before": "nominal moves (measured)", "after": "verified (measured)",
+                                      "residual": "model residual"}}.get(pose_set, {}).get(phase, phase)
+            rows.append([html.escape(pose_set), label, *(f"{st[k] * MM:.4f}" for k in ("mean", "rms", "max", "std")),
                          str(st["count"])])
     for pose_set, phases in (report.get("orientation_statistics") or {}).items():
         for phase in ("before", "after"):
@@ -57,7 +62,32 @@ def statistics_table(report: dict[str, Any]) -> str:
 
 
 def _value(value: float, unit: str) -> str:
+    if unit == "rad/(N m)":  # joint compliance
+        return f"{value * 1e6:+.4f} µrad/(N m)"
     return f"{value * MM:+.4f} mm" if unit == "m" else f"{value * MM:+.4f} mrad"
+
+
+def model_level_section(report: dict[str, Any]) -> str:
+    """The model level and, when chosen by cross-validation, the table of every level."""
+    level = report.get("model_level")
+    if level is None:
+        return ""
+    sel = report.get("model_selection")
+    if sel is None:
+        return f"<h2>Model</h2><p>Model level <b>{html.escape(str(level))}</b> (given, not cross-validated).</p>"
+    rows = []
+    for lv in sel["levels"]:
+        def mm(v: float | None) -> str:
+            return "–" if v is None else f"{v * MM:.4f}"
+        mark = "chosen" if lv["level"] == sel["chosen"] else html.escape(lv.get("note", ""))
+        rows.append([html.escape(lv["level"]), html.escape(lv["description"]), str(lv["parameters"]),
+                     mm(lv["cv_rms"]), mm(lv["cv_se"]), mm(lv["fit_rms"]), mark])
+    text = (f"<p>Level <b>{html.escape(sel['chosen'])}</b>, chosen by {sel['folds']}-fold cross-validation split "
+            f"by pose: the {html.escape(sel['rule'])}.</p>")
+    if not sel.get("calibration_helped", True):
+        text += "<p class='warn'>No model level beats the nominal model in cross-validation.</p>"
+    return "<h2>Model</h2>" + text + _table(["level", "", "parameters", "CV RMS (mm)", "± s.e. (mm)", "fit RMS (mm)",
+                                              ""], rows, numeric_from=2)
 
 
 def parameter_table(report: dict[str, Any]) -> str:
@@ -149,7 +179,7 @@ def render_report(data: ResultData, out: Path | str,
     out.parent.mkdir(parents=True, exist_ok=True)
     figures: dict[str, str] = {}
     written: list[Path] = []
-    for spec in FIGURES:
+    for spec in (*FIGURES, verification.FIGURE):
         if on_step is not None:
             on_step(spec.title)
         fig = spec.draw(data)
@@ -169,6 +199,8 @@ def render_report(data: ResultData, out: Path | str,
     body += ["<h2>Accuracy</h2>", statistics_table(report), figures.get("summary", "")]
     for slug in ("histograms", "per-pose", "workspace"):
         body.append(figures.get(slug, ""))
+    body.append(model_level_section(report))
+    body.append(verification.section(data, figures.get("verification", "")))
     body += ["<h2>Parameters</h2>", parameter_table(report), figures.get("parameters", ""),
              "<h3>Strong correlations</h3>", correlation_table(report),
              "<h2>Identifiability</h2>", identifiability_section(report)]
@@ -183,4 +215,4 @@ def render_report(data: ResultData, out: Path | str,
 
 def steps() -> int:
     """How many ``on_step`` calls a render makes (for a progress bar's total)."""
-    return len(FIGURES) + 1
+    return len(FIGURES) + 2
