@@ -331,6 +331,7 @@ def identify(
     observations: Observations,
     validation: Observations | None = None,
     marker0: Mapping[str, Array] | None = None,
+    base0: Array | None = None,
     options: IdentifyOptions | None = None,
     torques: Callable[[Array], Array] | None = None,
     folds: int = 5,
@@ -340,9 +341,9 @@ def identify(
     With ``auto`` the selection's warnings are added to the result's.
     """
     if level == "auto":
-        selection = select_model(chain, observations, validation, marker0, options=options, torques=torques,
+        selection = select_model(chain, observations, validation, marker0, base0, options=options, torques=torques,
                                  folds=folds)
         result = selection.result
         result.warnings.extend(w for w in selection.warnings if w not in result.warnings)
         return result, selection
-    return fit_level(level, chain, observations, validation, marker0, options=options, torques=torques), None
+    return fit_level(level, chain, observations, validation, marker0, base0, options=options, torques=torques), None
