@@ -16,7 +16,7 @@ import numpy as np
 from calsvc.bus.messages import CampaignInfo, CampaignStart, DeviceState, ErrorCode, Stats
 from calsvc.campaign import verify
 from calsvc.campaign.engine import Devices, Emit, Runner
-from calsvc.campaign.journal import CampaignRow, Journal, JournalWriteError
+from calsvc.campaign.journal import ACTIVE, CampaignRow, Journal, JournalWriteError
 from calsvc.campaign.plans import CartesianPlan, FilePlan, Iso9283Plan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model
@@ -138,6 +138,9 @@ class CellRuntime:
                 raise CellError("unavailable", self.error)
             return
         with devices.lock:
+            if self.config.sim is not None:  # an in-process emulator that stopped is started again
+                for emu_name, emulator in zip(self.config.sim.emulators, self.emulators, strict=False):
+                    self._addresses[emu_name] = emulator.start()
             for device in (devices.robot, *devices.instruments.values()):
                 try:
                     device.close()
@@ -280,7 +283,7 @@ class CellRuntime:
         with self.lock:
             if self.devices is None and not self.connect():
                 raise CellError("unavailable", f"cell {self.name} has no working devices: {self.error}")
-            if self.runner is not None and self.runner.alive:
+            if self.runner is not None and self.runner.alive and self.runner.status in ACTIVE:
                 raise CellError("conflict", f"campaign {self.runner.campaign} is {self.runner.status}; "
                                 "abort it or wait for it to finish")
             assert self.devices is not None
@@ -359,13 +362,18 @@ class CellRuntime:
 
     def info(self, row: CampaignRow) -> CampaignInfo:
         counts = self.journal.counts(row.id)
+        status, reason = row.status, row.reason
+        runner = self.runner
+        if runner is not None and runner.campaign == row.id and runner.alive:
+            status, reason = runner.status, runner.reason  # what the runner holds (a journal it cannot write)
         stats = None
         if row.summary and "statistics" in row.summary:
             stats = {s: {ph: Stats(**v) for ph, v in phases.items()} for s, phases in row.summary["statistics"].items()}
         return CampaignInfo(
-            id=row.id, cell=row.cell, name=str(row.request.get("name", "")), status=row.status,  # type: ignore[arg-type]
-            reason=row.reason, created=row.created, updated=row.updated, total=sum(counts.values()),
+            id=row.id, cell=row.cell, name=str(row.request.get("name", "")), status=status,  # type: ignore[arg-type]
+            reason=reason, created=row.created, updated=row.updated, total=sum(counts.values()),
             measured=counts.get("measured", 0), skipped=counts.get("skipped", 0), pending=counts.get("pending", 0),
+            skip_reasons=self.journal.skip_reasons(row.id) if counts.get("skipped") else {},
             result_dir=row.result_dir, statistics=stats)
 
     # --- the calibrated model -------------------------------------------------------------------
