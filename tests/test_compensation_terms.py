@@ -13,7 +13,7 @@ from calsvc.cli.main import main
 from calsvc.io.observations import write_csv
 from calsvc.sim.world import World
 from tests.simdata import random_q
-from tests.worlddata import collect, world_config
+from tests.worlddata import GEOMETRY, QUIET, collect, world_config
 
 SIGMA = 10e-6
 PAYLOAD = 30.0
@@ -26,8 +26,8 @@ def _identify(cal_csv: Path, out: Path, level: str) -> None:
 
 
 def test_joint_targets_from_every_term_land_closer(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    world = World(world_config("motta", seed=8, noise=SIGMA, payload=PAYLOAD, repeatability=0.0,
-                               encoder_resolution=0.0, compliance=2e-6, cyclic_1x=2e-4, cyclic_2x=2e-4))
+    world = World(world_config("motta", seed=8, noise=SIGMA, payload=PAYLOAD, **{
+        **QUIET, **GEOMETRY, "compliance": 2e-6, "cyclic_1x": 2e-4, "cyclic_2x": 2e-4}))
     cal, _ = collect(world, 80, 1)
     write_csv(tmp_path / "cal.csv", cal)
     _identify(tmp_path / "cal.csv", tmp_path / "full", "cyclic")

@@ -15,13 +15,10 @@ from calsvc.core.compliance import GravityTorques
 from calsvc.core.identify import IdentifyOptions
 from calsvc.core.selection import LEVELS, LevelScore, choose, fit_level, pose_folds, select_model
 from calsvc.sim.world import World
-from tests.worlddata import collect, nominal_markers, rms, world_config
+from tests.worlddata import GEOMETRY, QUIET, collect, nominal_markers, rms, world_config
 
 SIGMA = 10e-6
 PAYLOAD = 30.0
-QUIET = dict(translation=0.0, rotation=0.0, joint_offset=0.0, compliance=0.0, marker_error=0.0, repeatability=0.0,
-             encoder_resolution=0.0)
-GEOMETRY = dict(marker_error=0.5e-3, joint_offset=1e-3, translation=0.3e-3, rotation=0.3e-3)
 # The errors of each level's world: the level itself and everything below it.
 WORLDS = {
     "frame": dict(QUIET, marker_error=0.5e-3),
@@ -79,25 +76,26 @@ def test_auto_picks_the_level_of_the_world() -> None:
                            options=IdentifyOptions(default_sigma=SIGMA), torques=torques)
         assert sel.chosen == level, [(s.level, s.cv_rms, s.cv_se) for s in sel.scores]
         assert [s.level for s in sel.scores] == list(LEVELS)
-        assert sel.result.identifiability.rank == sel.score(level).parameters
+        assert len(sel.result.parameters) == sel.score(level).parameters
         assert sel.calibration_helped and not any("beats the nominal" in w for w in sel.warnings)
 
 
 def test_twenty_noisy_poses_do_not_get_the_full_model() -> None:
-    """Mocap-like 0.5 mm noise on 20 poses of a robot with ~1 mm errors: the full models overfit."""
-    world = World(world_config("motta", seed=4, noise=0.5e-3, payload=PAYLOAD, translation=0.2e-3, rotation=0.2e-3,
-                               joint_offset=0.5e-3, compliance=0.0, marker_error=0.5e-3))
+    """Mocap-like 0.5 mm noise on 20 poses of a robot with ~1 mm geometric errors: the richest levels
+    (compliance, cyclic: 26-38 parameters) follow the noise; CV keeps to a geometric level."""
+    world = World(world_config("motta", seed=4, noise=0.5e-3, payload=PAYLOAD, **{
+        **QUIET, "translation": 0.2e-3, "rotation": 0.2e-3, "joint_offset": 0.5e-3, "marker_error": 0.5e-3}))
     cal, _ = collect(world, 20, 3)
     fresh, fresh_true = collect(world, 200, 4)
     sel = select_model(world.nominal, cal, marker0=nominal_markers(world),
                        options=IdentifyOptions(default_sigma=0.5e-3), torques=GravityTorques(world.nominal, payload=PAYLOAD))
-    assert sel.chosen in ("nominal", "frame", "offsets"), [(s.level, s.cv_rms, s.cv_se) for s in sel.scores]
-    # ... and the choice is no worse on fresh poses than the nominal model.
-    chosen = rms(sel.result.predict(fresh), fresh_true)
-    nominal = rms(sel.score("nominal").result.predict(fresh), fresh_true)  # type: ignore[union-attr]
-    assert chosen <= nominal
-    assert sel.score("cyclic").cv_rms > 2 * sel.score(sel.chosen).cv_rms  # 55 parameters on 20 poses: overfit
-    assert any("fewer than 3 poses per parameter" in w for w in sel.warnings) or sel.chosen == "nominal"
+    assert sel.chosen not in ("compliance", "cyclic"), [(s.level, s.cv_rms, s.cv_se) for s in sel.scores]
+    # CV saw it: the full model's held-out error is the worst of the calibrated levels ...
+    assert sel.score("cyclic").cv_rms > max(sel.score(lv).cv_rms for lv in ("offsets", "geometric"))
+    # ... and the truth agrees: the choice beats the nominal model and the full one on fresh poses.
+    truth = {s.level: rms(s.result.predict(fresh), fresh_true) for s in sel.scores if s.result is not None}
+    assert truth[sel.chosen] < truth["nominal"] and truth[sel.chosen] < truth["cyclic"], truth
+    assert any("fewer than 3 poses per parameter" in w for w in sel.warnings)
 
 
 def test_linearised_folds_match_refitting_each_fold() -> None:

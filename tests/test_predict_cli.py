@@ -15,7 +15,7 @@ from calsvc.cli.main import main
 from calsvc.io.modelfile import read_model_file
 from calsvc.io.observations import read_csv, write_csv
 from calsvc.sim.world import World
-from tests.worlddata import collect, rms, world_config
+from tests.worlddata import GEOMETRY, QUIET, collect, rms, world_config
 
 SIGMA = 10e-6
 PAYLOAD = 30.0
@@ -24,8 +24,8 @@ PAYLOAD = 30.0
 @pytest.fixture(scope="module")
 def identified(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, World, Path, np.ndarray]:
     d = tmp_path_factory.mktemp("cyclic")
-    world = World(world_config("motta", seed=3, noise=SIGMA, payload=PAYLOAD, repeatability=0.0,
-                               encoder_resolution=0.0, compliance=2e-6, cyclic_1x=2e-4, cyclic_2x=2e-4))
+    world = World(world_config("motta", seed=3, noise=SIGMA, payload=PAYLOAD, **{
+        **QUIET, **GEOMETRY, "compliance": 2e-6, "cyclic_1x": 2e-4, "cyclic_2x": 2e-4}))
     cal, _ = collect(world, 80, 1)
     fresh, fresh_true = collect(world, 100, 2)
     write_csv(d / "cal.csv", cal)

@@ -11,6 +11,15 @@ from calsvc.sim import cells
 from calsvc.sim.world import World, WorldConfig
 from tests.simdata import random_q
 
+QUIET: dict[str, float] = {
+    "translation": 0.0, "rotation": 0.0, "joint_offset": 0.0, "compliance": 0.0, "marker_error": 0.0,
+    "repeatability": 0.0, "encoder_resolution": 0.0, "cyclic_1x": 0.0, "cyclic_2x": 0.0, "backlash": 0.0,
+    "thermal_expansion": 0.0, "warmup_kelvin": 0.0, "scale_ppm": 0.0, "distortion": 0.0,
+}
+"""Every error source of a preset off: start from this and switch on what a test is about."""
+GEOMETRY: dict[str, float] = {"marker_error": 0.5e-3, "joint_offset": 1e-3, "translation": 0.3e-3, "rotation": 0.3e-3}
+"""Geometric errors of a few tenths of a millimetre / milliradian."""
+
 
 def world_config(cell: str = "motta", seed: int = 0, noise: float | None = None, payload: float | None = None,
                  **errors: Any) -> WorldConfig:

@@ -174,29 +174,61 @@ def _weights(obs: Observations, options: IdentifyOptions) -> Array:
     return result
 
 
+def _fit_weights(result: CalibrationResult, obs: Observations, options: IdentifyOptions) -> Array:
+    """The data weights of the fit: 1 / (stated sigma x the noise scale the fit estimated)."""
+    w = _weights(obs, options)
+    noise = result.noise
+    if noise is None:
+        return w
+    pos = noise.ratio if noise.stated_sigma > 0 else 1.0
+    ang = (noise.angular_sigma / noise.stated_angular_sigma
+           if noise.angular_sigma is not None and noise.stated_angular_sigma else 1.0)
+    if obs.full_pose:
+        scale = np.tile(np.r_[np.full(3, pos), np.full(3, ang)], obs.rows)
+    else:
+        scale = np.full(w.size, pos)
+    result_w: Array = w / scale
+    return result_w
+
+
+def _prior_precision(result: CalibrationResult, active: list[int]) -> Array:
+    """1 / prior sigma^2 of the active parameters (0 for free ones): the MAP fit's prior rows."""
+    model = result.model
+    if result.priors is None:
+        return np.zeros(len(active))
+    sigma = np.asarray(result.priors.sigmas(model.names, model.prior_groups(), model.kinds()), dtype=float)[active]
+    out: Array = np.where(np.isfinite(sigma), 1.0 / np.where(np.isfinite(sigma), sigma, 1.0) ** 2, 0.0)
+    return out
+
+
 def linearised_cv(
     result: CalibrationResult, obs: Observations, fold: np.ndarray, options: IdentifyOptions,
 ) -> list[float]:
     """Held-out RMS position error (m) per fold, each fold predicted by the Gauss-Newton refit on the others.
 
     ``fold`` is each row's fold index (rows of one pose share it). The refit starts at the
-    all-pose solution and moves its identified parameters only.
+    all-pose solution and moves the parameters the fit identified, with the fit's own weights:
+    its data weights (stated sigma x estimated noise scale) and its prior rows (MAP).
     """
     model, x = result.model, result.x
-    kept = list(result.identifiability.kept)
+    index = {n: i for i, n in enumerate(model.names)}
+    active = [index[p.name] for p in result.parameters]
     angular = 1.0 if obs.full_pose else 0.0
     r, jac = model.residuals_and_jacobian(x, obs, angular)
     per_row = 6 if obs.full_pose else 3
-    w = _weights(obs, options)
+    w = _fit_weights(result, obs, options)
     rw = r * w
-    jw = jac[:, kept] * w[:, None]
-    scale = np.linalg.norm(jw, axis=0)
+    jw = jac[:, active] * w[:, None]
+    prior = _prior_precision(result, active)
+    scale = np.sqrt(np.sum(jw**2, axis=0) + prior)
     scale = np.where(scale > 0, scale, 1.0)
     js = jw / scale
+    ps = prior / scale**2  # the prior's precision in the scaled parameters
+    pg = prior * x[active] / scale  # and its gradient at the solution
     row_of = np.repeat(np.arange(obs.rows), per_row)
     position = np.tile(np.arange(per_row) < 3, obs.rows)
-    a_all = js.T @ js
-    g_all = js.T @ rw
+    a_all = js.T @ js + np.diag(ps)
+    g_all = js.T @ rw + pg
     out: list[float] = []
     for f in np.unique(fold):
         held = fold[row_of] == f
@@ -211,7 +243,7 @@ def linearised_cv(
             continue
         # Held-out position errors after the step, unweighted (metres).
         sel = held & position
-        e = r[sel] + jac[np.ix_(sel, kept)] @ (step / scale)
+        e = r[sel] + jac[np.ix_(sel, active)] @ (step / scale)
         out.append(float(np.sqrt(np.mean(np.sum(e.reshape(-1, 3) ** 2, axis=1)))))
     return out
 
@@ -296,7 +328,7 @@ def select_model(
             se = float(np.std(arr, ddof=1) / np.sqrt(len(arr))) if len(arr) > 1 else 0.0
         else:
             cv = se = float("inf")
-        scores.append(LevelScore(level, fit.identifiability.rank, cv, se, per_fold, _rms_error(fit, clean), fit,
+        scores.append(LevelScore(level, len(fit.parameters), cv, se, per_fold, _rms_error(fit, clean), fit,
                                  notes.get(level, "")))
     chosen = choose(scores)
     selection = Selection(chosen, scores, k, time.perf_counter() - started)
