@@ -78,6 +78,12 @@ class CyclicErrorModel(CompliantErrorModel):
         terms += [(c, j, harmonic_basis(q[:, j], k, leaf)) for c, j, k, leaf in self.cyclic_columns]
         return terms
 
+    def prior_groups(self) -> list[str]:
+        groups = super().prior_groups()
+        for c, _, _, _ in self.cyclic_columns:
+            groups[c] = "cyclic"
+        return groups
+
     def cyclic_terms(self, x: Array) -> dict[str, dict[str, float]]:
         """Per joint name, its cyclic coefficients {"a1c": rad, "a1s": rad, ...}."""
         out: dict[str, dict[str, float]] = {}

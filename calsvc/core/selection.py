@@ -82,13 +82,30 @@ def level_free(level: str, names: Sequence[str], chain: SerialChain, free: tuple
     return tuple(allowed)
 
 
+LEVEL_PRIORS: dict[str, float] = {"compliance": 5e-6, "cyclic": 0.5e-3}
+"""Prior 1-sigma of the non-geometric groups, unless the options' priors set them: joint compliance
+5e-6 rad/(N m) (industrial arms: 1e-7 to a few 1e-6 on the main axes), cyclic joint-error
+coefficients 0.5 mrad (reducer catalogues: transmission error within about 1 arcmin, 0.29 mrad)."""
+
+
+def level_options(options: IdentifyOptions) -> IdentifyOptions:
+    """The options with the non-geometric groups' default priors added (for a MAP fit)."""
+    priors = options.priors
+    if priors is None:
+        return options
+    for group, sigma in LEVEL_PRIORS.items():
+        if group not in priors.groups:
+            priors = priors.with_group(group, sigma)
+    return replace(options, priors=priors)
+
+
 def fit_level(
     level: str, chain: SerialChain, observations: Observations, validation: Observations | None = None,
     marker0: Mapping[str, Array] | None = None, base0: Array | None = None,
     options: IdentifyOptions | None = None, torques: Callable[[Array], Array] | None = None,
 ) -> CalibrationResult:
     """:func:`calibrate` at one model level."""
-    opts = options or IdentifyOptions()
+    opts = level_options(options or IdentifyOptions())
     starts = dict(marker0 or {})
     factory = level_model_factory(level, chain, observations, starts, torques)
     names = factory(np.eye(4)).names
