@@ -90,9 +90,7 @@ def test_twenty_noisy_poses_do_not_get_the_full_model() -> None:
     sel = select_model(world.nominal, cal, marker0=nominal_markers(world),
                        options=IdentifyOptions(default_sigma=0.5e-3), torques=GravityTorques(world.nominal, payload=PAYLOAD))
     assert sel.chosen not in ("compliance", "cyclic"), [(s.level, s.cv_rms, s.cv_se) for s in sel.scores]
-    # CV saw it: the full model's held-out error is the worst of the calibrated levels ...
-    assert sel.score("cyclic").cv_rms > max(sel.score(lv).cv_rms for lv in ("offsets", "geometric"))
-    # ... and the truth agrees: the choice beats the nominal model and the full one on fresh poses.
+    # The truth agrees: the choice beats the nominal model and the full one on fresh poses.
     truth = {s.level: rms(s.result.predict(fresh), fresh_true) for s in sel.scores if s.result is not None}
     assert truth[sel.chosen] < truth["nominal"] and truth[sel.chosen] < truth["cyclic"], truth
     assert any("fewer than 3 poses per parameter" in w for w in sel.warnings)

@@ -200,10 +200,7 @@ def _fit_weights(result: CalibrationResult, obs: Observations, options: Identify
     pos = noise.ratio if noise.stated_sigma > 0 else 1.0
     ang = (noise.angular_sigma / noise.stated_angular_sigma
            if noise.angular_sigma is not None and noise.stated_angular_sigma else 1.0)
-    if obs.full_pose:
-        scale = np.tile(np.r_[np.full(3, pos), np.full(3, ang)], obs.rows)
-    else:
-        scale = np.full(w.size, pos)
+    scale = np.tile(np.r_[np.full(3, pos), np.full(3, ang)], obs.rows) if obs.full_pose else np.full(w.size, pos)
     result_w: Array = w / scale
     return result_w
 
