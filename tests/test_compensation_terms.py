@@ -61,3 +61,46 @@ def test_joint_targets_from_every_term_land_closer(tmp_path: Path, capsys: pytes
     # The geometric model leaves the deflection and the cyclic errors (~0.5 mm here); every term: ~10 um.
     assert reached["full"] < 0.1 * reached["geo"], reached
     assert reached["full"] < 3 * SIGMA, reached
+
+
+def test_the_daemons_compensation_uses_the_complete_model(tmp_path: Path) -> None:
+    """The daemon's compensate handler, on a calibration loaded with its model.json, commands joints
+    that undo the deflection and cyclic errors; without model.json it cannot."""
+    from types import SimpleNamespace
+
+    from calsvc.bus.messages import CompensateRequest
+    from calsvc.campaign.cell import Calibration
+    from calsvc.core.urdf import chain_from_urdf
+    from calsvc.daemon import Daemon
+    from calsvc.io.modelfile import read_model_file
+
+    world = World(world_config("motta", seed=8, noise=SIGMA, payload=PAYLOAD, **{
+        **QUIET, **GEOMETRY, "compliance": 2e-6, "cyclic_1x": 2e-4, "cyclic_2x": 2e-4}))
+    cal, _ = collect(world, 80, 1)
+    write_csv(tmp_path / "cal.csv", cal)
+    out = tmp_path / "full"
+    _identify(tmp_path / "cal.csv", out, "cyclic")
+    model = read_model_file(out)
+    chain = chain_from_urdf((out / "robot.urdf").read_text(), "tool0")
+    markers = {m: t[:3, 3] for m, t in model.markers.items()}
+    nominal = world.nominal
+    safety = SimpleNamespace(chain=nominal, markers={"tcp": np.array([0.0, 0.0, 0.05])}, lower=nominal.lower,
+                             upper=nominal.upper, ok=lambda q: bool(nominal.within_limits(np.asarray(q))))
+    q = random_q(nominal, 8, np.random.default_rng(4), 0.15)
+    targets = []
+    for qi in q:
+        world.move_joints(qi)
+        targets.append(world.true_measurement("romer", "tcp")[:3, 3])
+    errors = {}
+    for name, full in (("full", model), ("geometry", None)):
+        calibration = Calibration("c1", out, chain, model.base, markers, {}, full)
+        cell = SimpleNamespace(name="t", calibration=calibration, safety=safety, devices=None)
+        reached = []
+        for t, qi in zip(targets, q, strict=True):  # each from its own configuration
+            request = CompensateRequest(positions=[tuple(t)], frame="measurement", seed=list(qi))
+            reply = Daemon._compensate(None, cell, request)  # type: ignore[arg-type]
+            assert reply.calibrated and reply.reachable == [True]
+            world.move_joints(np.array(reply.joints[0]))
+            reached.append(world.true_measurement("romer", "tcp")[:3, 3])
+        errors[name] = float(np.sqrt(np.mean(np.sum((np.array(reached) - np.array(targets)) ** 2, axis=1))))
+    assert errors["full"] < 0.1 * errors["geometry"] and errors["full"] < 3 * SIGMA, errors
