@@ -182,6 +182,10 @@ class Daemon:
             log.warning("calsvc daemon serving cells %s on %s (%s, NO credentials: every local account can "
                         "drive the robots; see docs/deployment.md, \"Local-only with credentials\")",
                         ", ".join(self.cells), where, zconf.mode)
+        for cell in self.cells.values():  # e.g. an emulator refused the cell's world: say so, with the reason
+            state, message = cell.state()
+            if state == "fault":
+                log.error("cell %s is out of service: %s", cell.name, message)
         return self
 
     def stop(self) -> None:

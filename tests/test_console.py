@@ -313,3 +313,67 @@ def test_a_slow_client_is_dropped_and_the_publisher_never_waits() -> None:
 
     received, slow_left, dropped, other = asyncio.run(scenario())
     assert received == QUEUE + 50 and dropped and slow_left == 1 and other == 0  # only the end-of-stream marker left
+
+
+def test_the_event_stream_carries_the_cells_publications(users_file: Path, tmp_path: Path) -> None:
+    hub = Hub()
+    app = build_app(Console(users_file=users_file, mesh=RecordingMesh(), hub=hub, reports=Reports(tmp_path)))
+    with TestClient(app, follow_redirects=False) as client:  # the lifespan binds the hub to the app's loop
+        sign_in(client, "victor")
+        with client.stream("GET", "/api/events?cell=motta") as stream:
+            assert stream.headers["content-type"].startswith("text/event-stream")
+            lines = stream.iter_lines()
+            assert next(lines) == "retry: 2000" and next(lines) == "event: hello"
+            hub.publish_threadsafe(Event("cell-b", "progress", json.dumps({"campaign": "b-1", "done": 1})))
+            hub.publish_threadsafe(Event("motta", "progress", json.dumps({"campaign": "m-1", "done": 2})))
+            got = [line for line in (next(lines) for _ in range(6)) if line.startswith(("event:", "data:"))]
+            assert got[-2:] == ["event: progress", 'data: {"campaign": "m-1", "done": 2}']  # cell-b filtered out
+    assert hub.history["m-1"][0]["done"] == 2 and hub.subscribers == set()
+
+
+def test_tls_serves_https_with_secure_cookies(users_file: Path, tmp_path: Path) -> None:
+    import http.client
+    import shutil
+    import ssl
+    import subprocess
+    import urllib.request
+
+    from calsvc.console.server import Server, bind
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (to make a test certificate)")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=127.0.0.1",
+                    "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", str(key), "-out", str(cert)],
+                   check=True, capture_output=True)
+    console = Console(users_file=users_file, mesh=RecordingMesh(), hub=Hub(), reports=Reports(tmp_path), secure=True)
+    server = Server(console, bind("127.0.0.1:0"), cert, key).start()
+    try:
+        assert server.url.startswith("https://127.0.0.1:")
+        context = ssl.create_default_context(cafile=str(cert))
+        with urllib.request.urlopen(server.url + "/login", context=context, timeout=10) as r:
+            assert r.status == 200 and "Secure" in r.headers["set-cookie"] and "HttpOnly" in r.headers["set-cookie"]
+        with pytest.raises((OSError, http.client.HTTPException)):  # no plain HTTP on the TLS port
+            urllib.request.urlopen(server.url.replace("https", "http") + "/login", timeout=10)
+    finally:
+        server.stop()
+
+
+def test_repeated_failed_sign_ins_lock_the_name(console: tuple[TestClient, RecordingMesh],
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    import calsvc.console.app as app_module
+
+    monkeypatch.setattr(app_module, "LOCK_FAILURES", 2)
+    client, _ = console
+    post = {"content-type": "application/x-www-form-urlencoded"}
+
+    def attempt(password: str) -> int:
+        token = re.search(r'name="csrf" value="([^"]+)"', client.get("/login").text).group(1)  # type: ignore[union-attr]
+        return client.post("/login", content=f"csrf={token}&user=olga&password={password}", headers=post).status_code
+
+    assert [attempt("wrong-1"), attempt("wrong-2")] == [401, 401]
+    assert attempt(USERS["olga"][1]) == 429  # locked: even the right password waits out the window
+    assert client.get("/api/cells").status_code == 401
+    sign_in(client, "victor")  # other names are not locked
+    monkeypatch.setattr(app_module, "LOCK_WINDOW", 0.0)
+    assert attempt(USERS["olga"][1]) == 303

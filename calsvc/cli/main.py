@@ -166,6 +166,12 @@ def _main(argv: Sequence[str] | None) -> int:
     except (UsageError, InputError) as exc:
         print(f"calsvc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader went away (`calsvc robots --json | head`): stop quietly, as other tools do.
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except Exception as exc:
         from calsvc.bus.rpc import RpcError
 

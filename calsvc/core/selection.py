@@ -387,8 +387,8 @@ def identify(
     With ``auto`` the selection's warnings are added to the result's.
     """
     if level == "auto":
-        selection = select_model(chain, observations, validation, marker0, base0, options=options, torques=torques,
-                                 folds=folds)
+        selection = select_model(chain, observations, validation, marker0, base0=base0, options=options,
+                                 torques=torques, folds=folds)
         result = selection.result
         result.warnings.extend(w for w in selection.warnings if w not in result.warnings)
         return result, selection
