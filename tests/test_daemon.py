@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -105,7 +106,8 @@ def test_campaign_end_to_end_over_zenoh(daemon: Any) -> None:
     assert final.status == "done", final.reason
     assert final.measured + final.skipped == 129 and final.measured >= 120
     val = final.statistics["validation"]  # type: ignore[index]
-    assert val["before"].mean > 0.8e-3 and val["after"].mean < 0.15e-3
+    # The realistic Motta cell: what no geometric model holds (reducers, compliance, warm-up) stays.
+    assert val["before"].mean > 0.8e-3 and val["after"].mean < 0.25 * val["before"].mean
     res = call(session, keys.key("motta", keys.CAMPAIGN_RESULTS), ResultsRequest(campaign=info.id, observations=True),
                CampaignResults)
     assert res.report is not None and res.report["statistics"]["validation"]["after"]["mean"] == val["after"].mean
@@ -282,22 +284,35 @@ def campaign_csvs(tmp: Path, name: str, kill_after: int | None,
 
 
 def test_kill_9_mid_campaign_then_resume_reproduces_an_uninterrupted_run(tmp_path: Path) -> None:
-    """Exact equality, not just the same pose set: on a simulated cell the engine reseeds the world's noise
-    per (campaign seed, pose index, repeat), so the pose interrupted by SIGKILL is re-measured with the very
-    noise an uninterrupted run draws; the journal's one-transaction-per-pose guarantees no pose is lost or
-    duplicated."""
+    """The same pose set, the same joints and the same noise: on a simulated cell the engine reseeds the
+    world's noise per (campaign seed, pose index, repeat), so the pose interrupted by SIGKILL is re-measured
+    with the very noise an uninterrupted run draws; the journal's one-transaction-per-pose guarantees no pose
+    is lost or duplicated. What depends on the arm's history -- the warm-up (time spent moving) and each
+    joint's backlash side -- restarts with the simulated world, as it would not on a real robot: positions
+    measured after the restart agree within those effects (tens of micrometres), the ones before exactly."""
     reference, _ = campaign_csvs(tmp_path, "reference", None)
     resumed, restarts = campaign_csvs(tmp_path, "killed", kill_after=15)
     assert restarts == 1
     assert set(reference) == {"calibration", "validation"}
-    for pose_set in reference:
-        ref_rows, got_rows = reference[pose_set].splitlines(), resumed[pose_set].splitlines()
-        ids = [row.split(",")[0] for row in got_rows[1:]]
-        assert len(ids) == len(set(ids)), "a pose was recorded twice"
-        assert got_rows == ref_rows
+
+    def same_run(ref: dict[str, str], got: dict[str, str], exact_before: int) -> None:
+        for pose_set in ref:
+            ref_rows, got_rows = ref[pose_set].splitlines(), got[pose_set].splitlines()
+            ids = [row.split(",")[0] for row in got_rows[1:]]
+            assert len(ids) == len(set(ids)), "a pose was recorded twice"
+            assert len(got_rows) == len(ref_rows) and got_rows[0] == ref_rows[0]
+            for a, b in zip(ref_rows[1:], got_rows[1:], strict=True):
+                fa, fb = a.split(","), b.split(",")
+                assert fa[:8] == fb[:8]  # pose, joints, marker
+                if pose_set == "calibration" and int(fa[0]) < exact_before:
+                    assert a == b
+                xyz = np.array([float(v) for v in fa[8:11]]) - np.array([float(v) for v in fb[8:11]])
+                assert np.linalg.norm(xyz) < 0.1e-3, (a, b)
+
+    same_run(reference, resumed, 15)
     # SIGTERM is graceful: the current pose is finished, the daemon exits 0, and a restart resumes.
     graceful, _ = campaign_csvs(tmp_path, "terminated", kill_after=20, sig=signal.SIGTERM)
-    assert graceful == reference
+    same_run(reference, graceful, 20)
 
 
 # --- configuration errors -----------------------------------------------------------------------

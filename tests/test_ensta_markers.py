@@ -23,7 +23,7 @@ from calsvc.daemon import Daemon
 from calsvc.demo import free_port
 from calsvc.demo_ensta import ensta_config, floor_fit, nominal_markers, truth_model
 from calsvc.sim import World
-from calsvc.sim.cells import preset
+from calsvc.sim.cells import idealised, preset
 from calsvc.sim.plugins import SimInstrument, SimRobot
 
 SPHERES = [f"m{i}" for i in range(1, 8)]
@@ -51,7 +51,9 @@ def random_poses(chain: Any, n: int, seed: int) -> np.ndarray:
 
 
 def test_multi_marker_identification_recovers_every_sphere_offset() -> None:
-    world = World(preset("ensta-ur10e", seed=11))
+    # The multi-marker model on a cell with exactly what it models (no reducer errors, compliance,
+    # warm-up or camera distortion): the offsets must come back to the noise's tens of micrometres.
+    world = World(idealised(preset("ensta-ur10e", seed=11), keep=("repeatability", "encoder_resolution")))
     chain = robots.load("ur10e")
     cal = observe(world, random_poses(chain, 70, 1))
     fresh = observe(world, random_poses(chain, 30, 2))
@@ -114,10 +116,12 @@ def test_occluded_spheres_are_absent_never_wrong(tmp_path: Path) -> None:
         hidden_by_links += len(SPHERES) - 1 - len(seen)
         assert set(names[obs.pose == p.idx]) == seen, p.idx
     assert hidden_by_links > 0  # the line-of-sight model did hide some
-    # Every sphere that is reported is where it truly is (camera noise of a 10-frame average).
+    # Every sphere that is reported is where it is: within the camera noise and what the geometric truth
+    # does not hold (reducers, compliance, warm-up, the camera's distortion: tenths of a millimetre); a
+    # sphere reported for another would be off by their 40+ mm spacing.
     model = truth_model(world, "optitrack", obs.markers, full_pose=False)
     err = np.linalg.norm(model.predict(np.zeros(model.size), obs)[:, :3, 3] - obs.position, axis=1)
-    assert np.max(err) < 0.25e-3
+    assert np.max(err) < 1e-3
 
 
 class FlickeringCamera(SimInstrument):
@@ -222,7 +226,7 @@ def test_an_untracked_rigid_body_skips_the_pose_a_tracked_one_gives_full_poses(t
     assert obs is not None and obs.full_pose and set(obs.marker) == {"m1"}
     model = truth_model(world, "optitrack", ["m1"], full_pose=True)
     truth = model.predict(np.zeros(model.size), obs)
-    assert np.max(np.linalg.norm(truth[:, :3, 3] - obs.position, axis=1)) < 0.25e-3
+    assert np.max(np.linalg.norm(truth[:, :3, 3] - obs.position, axis=1)) < 1e-3  # as above
     assert obs.quaternion is not None
     measured = se3.quat_to_matrix(obs.quaternion)
     angles = np.linalg.norm(se3.log3(np.swapaxes(measured, -1, -2) @ truth[:, :3, :3]), axis=-1)

@@ -26,7 +26,7 @@ def test_demo_with_the_documented_faults(tmp_path: Path, capsys: pytest.CaptureF
     serial = out["summary_of_last_daemon"]["serial"]
     assert all(d["corrupted"] > 0 and d["dropped"] > 0 for link in serial.values() for d in link.values())
     assert out["moves_received"] >= 110 and out["moves_outside_limits"] == 0
-    assert out["before"]["mean"] > 1e-3 and out["after"]["mean"] < 0.1e-3
+    assert out["before"]["mean"] > 1e-3 and out["after"]["mean"] < 0.25 * out["before"]["mean"]
 
 
 def test_demo_rejects_a_bad_fault_spec(capsys: pytest.CaptureFixture[str]) -> None:
