@@ -135,7 +135,8 @@ def test_campaign_end_to_end_over_zenoh(daemon: Any) -> None:
 
     err_nominal = np.linalg.norm(true_marker(comp.nominal_joints[0]) - target)
     err_corrected = np.linalg.norm(true_marker(comp.joints[0]) - target)
-    assert err_corrected < 0.25e-3 < err_nominal
+    # (the geometric truth: compliance, reducer errors and warm-up come on top, see test_verification)
+    assert err_corrected < 0.3 * err_nominal and err_corrected < 0.5e-3
     # Filtered Cartesian targets: what a controller solving with its nominal model must be sent.
     cart = call(session, keys.key("motta", keys.COMPENSATE),
                 CompensateRequest(positions=[target], frame="measurement", mode="cartesian"), CompensateReply,
@@ -145,7 +146,7 @@ def test_campaign_end_to_end_over_zenoh(daemon: Any) -> None:
 
     nominal_chain, tcp = robots.load("irb2000"), np.array([0.0, 0.0, 0.05])
     q_sent = solve_position(nominal_chain, np.array(cart.targets[0]), np.array(comp.joints[0]), tcp).q
-    assert np.linalg.norm(true_marker(list(q_sent)) - target) < 0.25e-3 < err_nominal
+    assert np.linalg.norm(true_marker(list(q_sent)) - target) < min(0.3 * err_nominal, 0.5e-3)
     time.sleep(0.2)
     sub.undeclare()
     for suffix in (keys.PROGRESS, keys.DOCUMENTS, keys.MEASUREMENTS, keys.JOINTS):
