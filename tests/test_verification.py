@@ -152,3 +152,63 @@ def test_compensated_moves_are_measured_below_the_nominal_ones(tmp_path: Path) -
     assert any(p.name.endswith("-verification.png") for p in rendered.figures)
     report = json.loads((Path(row.result_dir) / "report.json").read_text())
     assert report["statistics"]["verification"]["after"] == stats["after"]
+
+
+def test_filtered_cartesian_mode_and_a_grid_of_targets(tmp_path: Path) -> None:
+    """verify.mode = cartesian: filtered targets, solved by the controller's nominal IK, measured;
+    no nominal run (verify.nominal = false), so the verification set has no 'before'."""
+    grid = GridPlan(centre=(1.0, 0.2, 1.0), spacing=0.05, counts=(3, 2, 2), region="box")
+    request = CampaignStart(calibration=[MottaPlan()], validation=[], verification=[grid], seed=4)
+    cell, row = run_cell(tmp_path, request, verify={"mode": "cartesian", "nominal": False})
+    stats = row.summary["statistics"]["verification"]
+    before = row.summary["statistics"]["calibration"]["before"]["mean"]
+    assert "before" not in stats and stats["after"]["count"] == 12
+    assert stats["after"]["mean"] < 0.2 * before
+    docs = [b for _, _, b in cell.journal.documents(row.id, "event") if b.get("phase") == "verification-plan"]
+    assert len(docs) == 1 and docs[0]["mode"] == "cartesian"
+    sent = np.array([p["sent"] for p in docs[0]["poses"]])
+    wanted = np.array([p["target"] for p in docs[0]["poses"]])
+    # The filtered targets differ from the wanted ones by the correction (about the nominal error).
+    shift = np.linalg.norm(sent - wanted, axis=1)
+    assert np.all(shift > 1e-5) and np.all(shift < 5e-3)
+    # Every compensated move was checked and sent: the journal's joints are the nominal IK of the sent targets.
+    poses = {p.idx: p for p in cell.journal.poses(row.id)}
+    for entry in docs[0]["poses"]:
+        q = np.array(poses[entry["pose"]].q)
+        assert SAFETY.points(q)[1] == pytest.approx(entry["sent"], abs=1e-6)
+
+
+def test_shutdown_during_verification_resumes_without_repeating_a_move(tmp_path: Path) -> None:
+    journal = Journal(tmp_path / "journal.sqlite")
+    holder: dict[str, Any] = {}
+
+    def emit(topic: str, msg: Any) -> None:
+        # Checkpoint (SIGTERM) as soon as the third compensated move is journalled.
+        if topic == "progress" and msg.status == "verifying" and msg.pose is not None and "cell" in holder:
+            done = [p for p in holder["cell"].journal.poses(msg.campaign, "measured") if p.set == "verification"]
+            if len(done) >= 3 and holder["cell"].runner is not None:
+                holder["cell"].runner.shutdown()
+
+    cell = CellRuntime("vcell", cell_config(), journal, tmp_path, emit, registry())
+    holder["cell"] = cell
+    cell.open()
+    request = CampaignStart(calibration=[MottaPlan()], validation=[],
+                            verification=[RandomPlan(count=8, seed=3, space="cartesian", regions="motta")], seed=6)
+    cid = cell.start_campaign(request)
+    assert cell.runner is not None
+    cell.runner.join(120)
+    row = journal.campaign(cid)
+    assert row is not None and row.status == "verifying"
+    measured = {p.idx: p.q for p in journal.poses(cid, "measured") if p.set == "verification"}
+    assert 3 <= len(measured) < 8
+    holder.pop("cell")
+    cell.resume_crashed()
+    assert cell.runner is not None
+    cell.runner.join(120)
+    row = journal.campaign(cid)
+    assert row is not None and row.status == "done", row.reason
+    assert row.summary["statistics"]["verification"]["after"]["count"] == 8
+    after = {p.idx: p.q for p in journal.poses(cid) if p.set == "verification"}
+    assert all(after[i] == q for i, q in measured.items())  # the moves already measured were kept
+    plans = [b for _, _, b in journal.documents(cid, "event") if b.get("phase") == "verification-plan"]
+    assert [len(b["poses"]) for b in plans] == [8, 8 - len(measured)]
