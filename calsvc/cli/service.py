@@ -501,6 +501,9 @@ def _figures(msg: Any) -> str:
     if msg.after:
         st = msg.after.get("validation") or next(iter(msg.after.values()))
         parts.append(f"after {st.mean * 1e3:.3f}/{st.max * 1e3:.2f} mm")
+        if "verification" in msg.after:
+            v = msg.after["verification"]
+            parts.append(f"verified {v.mean * 1e3:.3f}/{v.max * 1e3:.2f} mm")
     if msg.skipped:
         parts.append(f"{msg.skipped} skipped")
     return "  ".join(parts)
