@@ -610,6 +610,9 @@ def _figures(msg: Any) -> str:
         name = "validation" if "validation" in msg.after else next(iter(msg.after))
         st = msg.after[name]
         parts.append(f"after ({name}) {st.mean * 1e3:.3f}/{st.max * 1e3:.2f} mm")
+        if "verification" in msg.after:
+            v = msg.after["verification"]
+            parts.append(f"verified {v.mean * 1e3:.3f}/{v.max * 1e3:.2f} mm")
     if msg.skipped:
         parts.append(f"{msg.skipped} skipped")
     return "  ".join(parts)
