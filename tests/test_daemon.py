@@ -388,6 +388,11 @@ def test_serial_device_fault_pauses_with_the_reason_then_resume_completes(tmp_pa
     cell = emulator_cell()
     cell["robot"].update(ack_timeout=0.05, retries=1, reply_timeout=0.1)
     cell["retries"] = {"device": 1, "delay": 0.0}
+    call_deadline = 5.0  # no one device call may take longer (the engine faults it past this)
+    cell["measure"]["device_timeout"] = call_deadline
+    # Silent link -> paused: at most (retries + 1) attempts, each bounded by the call deadline, plus the
+    # stop command (also bounded); generous slack for a loaded machine.
+    pause_within = (cell["retries"]["device"] + 2) * call_deadline + 10.0
     config = parse_config({"service": {"state_dir": str(tmp_path), "zenoh": {"listen": [endpoint]}},
                            "cells": {"motta": cell}})
     d = Daemon(config).start()
@@ -404,11 +409,13 @@ def test_serial_device_fault_pauses_with_the_reason_then_resume_completes(tmp_pa
             assert time.monotonic() < deadline
             time.sleep(0.01)
         abb.silent = True
-        paused = wait_status(session, "motta", info.id, ("paused",), timeout=20)
+        paused = wait_status(session, "motta", info.id, ("paused",), timeout=pause_within)
         assert "DeviceTimeout" in paused.reason and "after 2 attempts" in paused.reason
         assert paused.pending > 0
-        time.sleep(0.2)
-        assert any("DeviceTimeout" in r for r in reasons)
+        deadline = time.monotonic() + 10  # the progress publication follows the journal write at once
+        while not any("DeviceTimeout" in r for r in reasons):
+            assert time.monotonic() < deadline, reasons[-5:]
+            time.sleep(0.01)
         abb.silent = False
         call(session, keys.key("motta", keys.CAMPAIGN_RESUME), CampaignRef(campaign=info.id), CampaignInfo)
         final = wait_status(session, "motta", info.id, ("done",), timeout=30)

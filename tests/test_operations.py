@@ -246,7 +246,6 @@ def test_a_device_call_past_its_deadline_faults_the_device_and_pauses(tmp_path: 
         hang[0] = False
         release.set()
         call(cell.session, cell.key(keys.CAMPAIGN_RESUME), CampaignRef(campaign=info.id), CampaignInfo)
-        assert cell.runtime.devices.robot is not robot  # the link was reopened: a fresh driver
         final = cell.wait(info.id, ("done",), timeout=60)
         assert final.measured + final.skipped == 200
 

@@ -223,7 +223,14 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Any, Any]
     d.stop()
 
 
-@pytest.mark.parametrize("suffix", sorted(READ | CONTROL))
+MALFORMED = ((b"\xff\xfe\x00", {"bad_request"}), (b"{not json", {"bad_request"}),
+             (b"[1, 2, 3]", {"bad_request"}), (b'"READY=1"', {"bad_request"}),
+             (json.dumps({"no_such_field": 1}).encode(), {"invalid"}),
+             (json.dumps({"campaign": {"$ne": None}}).encode(), {"invalid"}),
+             (b'{"positions": [[1e308, 1e308, 1e308]], "seed": "x"}', {"invalid"}))
+
+
+@pytest.mark.parametrize("suffix", sorted((READ | CONTROL) - {keys.ESTOP}))
 def test_every_queryable_rejects_malformed_requests(daemon: tuple[Any, Any], suffix: str) -> None:
     _d, session = daemon
     key = keys.key(CELL, suffix)
@@ -238,3 +245,13 @@ def test_every_queryable_rejects_malformed_requests(daemon: tuple[Any, Any], suf
     listing = call_raw(session, keys.key(CELL, keys.CAMPAIGN_LIST), b"{}")
     assert listing == {"campaigns": []}, "no malformed request started anything"
     assert call_raw(session, keys.key(CELL, keys.STATUS), b"")["state"] == "idle"
+
+
+def test_the_estop_is_never_refused_for_its_payload(daemon: tuple[Any, Any]) -> None:
+    """The one exception: an e-stop is served whatever it carries (tests/test_operations.py checks it
+    stops a moving campaign); malformed payloads change nothing else."""
+    _d, session = daemon
+    for payload, _codes in MALFORMED:
+        ack = call_raw(session, keys.key(CELL, keys.ESTOP), payload, timeout=5)
+        assert ack["ok"] and ack["message"] == "robot stopped", (payload, ack)
+    assert call_raw(session, keys.key(CELL, keys.CAMPAIGN_LIST), b"{}") == {"campaigns": []}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 import uuid
@@ -67,6 +68,7 @@ class CellRuntime:
         self.stopping = False
         self._device_state: dict[str, tuple[str, str]] = {}
         self._addresses: dict[str, str] = {}
+        self._built: dict[str, dict[str, str]] = {}  # device -> the emulator addresses it was built with
 
     # --- lifecycle ------------------------------------------------------------------------------
     def open(self) -> None:
@@ -121,48 +123,49 @@ class CellRuntime:
             log.error("cell %s: %s", self.name, self.error)
             return False
         self.devices = Devices(robot, instruments)
+        self._built = {name: dict(self._addresses) for _k, _d, name in self.device_names}
         self.error = ""
         return True
 
     def reconnect(self) -> None:
-        """Close the devices and open them again (resume after a link fault); raises when they cannot be
-        opened. The same :class:`Devices` object is updated, so the campaign runner keeps using it."""
+        """Close every device link and open it again (resume after a link fault); raises when one cannot
+        be opened. The same :class:`Devices` object is updated, so the campaign runner keeps using it;
+        a device whose address moved (an in-process emulator started again on a new pty) is rebuilt."""
         devices = self.devices
         if devices is None:
             if not self.connect():
                 raise CellError("unavailable", self.error)
             return
         with devices.lock:
-            if self.config.sim is not None:  # an in-process emulator that stopped is started again
+            if self.config.sim is not None:  # an in-process emulator whose pty is gone is started again
                 for emu_name, emulator in zip(self.config.sim.emulators, self.emulators, strict=False):
-                    self._addresses[emu_name] = emulator.start()
-            for device in (devices.robot, *devices.instruments.values()):
+                    address = self._addresses.get(emu_name, "")
+                    if address.startswith("/dev/") and not os.path.exists(address):
+                        self._addresses[emu_name] = emulator.start()
+            tables = [("robot", "robot", self.config.robot)] + [
+                ("instrument", name, table)
+                for (_k, _d, name), table in zip(self.device_names[1:], self.config.instruments, strict=True)]
+            for kind, name, table in tables:
+                old = devices.robot if name == "robot" else devices.instruments[name]
                 try:
-                    device.close()
-                except Exception as exc:  # a dead link may fail to close: it is replaced anyway
-                    log.debug("cell %s: close before reconnecting: %s", self.name, exc)
-            opened: list[Any] = []
-            try:
-                robot = self.reg.build("robot", _resolve(self.config.robot, self._addresses))
-                instruments = {name: self.reg.build("instrument", _resolve(table, self._addresses))
-                               for (_k, _d, name), table in zip(self.device_names[1:], self.config.instruments,
-                                                                strict=True)}
-                for device in (robot, *instruments.values()):
+                    old.close()
+                except Exception as exc:  # a dead link may fail to close: it is reopened anyway
+                    log.debug("cell %s: close %s before reconnecting: %s", self.name, name, exc)
+                resolved = _resolve(table, self._addresses)
+                device = old if resolved == _resolve(table, self._built.get(name, {})) else \
+                    self.reg.build(kind, resolved)
+                try:
                     device.connect()
-                    opened.append(device)
-            except Exception as exc:
-                for device in opened:
-                    try:
-                        device.close()
-                    except Exception as close_exc:  # already failing: report the first error
-                        log.debug("close after a failed reconnect: %s", close_exc)
-                self.error = f"devices: {type(exc).__name__}: {exc}"
-                raise
-            devices.robot = robot
-            devices.instruments.clear()
-            devices.instruments.update(instruments)
+                except Exception as exc:
+                    self.error = f"devices: {name}: {type(exc).__name__}: {exc}"
+                    raise
+                if name == "robot":
+                    devices.robot = device
+                else:
+                    devices.instruments[name] = device
+                self._built[name] = dict(self._addresses)
             self.error = ""
-            log.info("cell %s: devices reopened", self.name)
+            log.info("cell %s: device links reopened", self.name)
 
     def close(self) -> None:
         self.stopping = True

@@ -589,15 +589,18 @@ def run_demo(args: argparse.Namespace) -> int:
     temporary = args.state_dir is None
     if temporary:
         args.state_dir = Path(tempfile.mkdtemp(prefix=f"calsvc-demo-{args.cell}-"))
+    code = 1
     try:
-        return _run_fault_demo(args) if args.faults is not None else _run_demo(args)
+        code = _run_fault_demo(args) if args.faults is not None else _run_demo(args)
+        return code
     finally:
         if temporary:
             if args.keep:
                 print(f"state dir kept: {args.state_dir}", file=sys.stderr)
             else:
                 shutil.rmtree(args.state_dir, ignore_errors=True)
-                print(f"removed the temporary state dir {args.state_dir} (--keep keeps it)", file=sys.stderr)
+                if code == 0:  # an error stays the one line it is
+                    print(f"removed the temporary state dir {args.state_dir} (--keep keeps it)", file=sys.stderr)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
