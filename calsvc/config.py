@@ -42,6 +42,10 @@ class ZenohConfig(_Model):
     connect: list[str] = Field(default_factory=list, description="endpoints (routers, peers) to connect to")
     multicast_scouting: bool = Field(default=False, description="zenoh multicast scouting (off: loopback only)")
     config_file: str | None = Field(default=None, description="a zenoh json5 config file to start from")
+    credentials: Path | None = Field(
+        default=None, description="local-only with credentials: a file of `user:password` lines (0600, e.g. "
+        "a systemd credential); every peer or client must give one of them (zenoh usrpwd), so a local "
+        "account without a password cannot drive the robot. Clients: `--credentials FILE` (one line)")
     overrides: dict[str, Any] = Field(
         default_factory=dict,
         description="json5 paths -> values inserted verbatim, e.g. TLS or user/password: "
@@ -58,6 +62,8 @@ class ZenohConfig(_Model):
             conf.insert_json5("listen/endpoints", json.dumps(self.listen))
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+        if self.credentials is not None:
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(self.credentials)))
         for key, value in self.overrides.items():
             conf.insert_json5(key, json.dumps(value))
         return conf
@@ -65,8 +71,8 @@ class ZenohConfig(_Model):
     def client(self) -> ZenohConfig:
         """The configuration a local client uses to reach a daemon configured with this one."""
         if self.mode == "client" or not self.listen:
-            return self.model_copy(update={"listen": []})
-        return self.model_copy(update={"mode": "client" if self.mode == "router" else "peer",
+            return self.model_copy(update={"listen": [], "credentials": None})
+        return self.model_copy(update={"mode": "client" if self.mode == "router" else "peer", "credentials": None,
                                        "listen": [], "connect": self.listen + self.connect})
 
 

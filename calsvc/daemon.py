@@ -125,7 +125,7 @@ def check_results(journal: Journal, state_dir: Path) -> None:
 def credentials_configured(zconf: Any) -> bool:
     """Whether the zenoh configuration asks peers for credentials (user/password or TLS client certs)."""
     keys_ = " ".join(zconf.overrides)
-    return bool(zconf.config_file) or "usrpwd" in keys_ or "tls" in keys_
+    return zconf.credentials is not None or bool(zconf.config_file) or "usrpwd" in keys_ or "tls" in keys_
 
 
 class Daemon:
@@ -180,7 +180,7 @@ class Daemon:
             log.info("calsvc daemon serving cells %s on %s (%s)", ", ".join(self.cells), where, zconf.mode)
         else:
             log.warning("calsvc daemon serving cells %s on %s (%s, NO credentials: every local account can "
-                        "drive the robots; see docs/deployment.md, \"Local-only with credentials\")",
+                        "drive the robots; set [service.zenoh] credentials; docs/deployment.md)",
                         ", ".join(self.cells), where, zconf.mode)
         return self
 

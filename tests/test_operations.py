@@ -301,3 +301,28 @@ def test_estop_reason_is_bounded_and_printable(tmp_path: Path) -> None:
         call_raw(cell.session, cell.key(keys.ESTOP), json.dumps({"reason": "bump\n\x00" + "y" * 5000}))
         reason = cell.info(info.id).reason
         assert reason.startswith("emergency stop: bump") and len(reason) < 250 and "\x00" not in reason
+
+
+# --- deployment -----------------------------------------------------------------------------------
+def test_local_only_with_credentials_refuses_a_client_without_them(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    creds = tmp_path / "credentials.txt"
+    creds.write_text("operator:pw-operator\n")
+    creds.chmod(0o600)
+    endpoint = ops.free_endpoint()
+    config = parse_config({"service": {"state_dir": str(tmp_path / "state"),
+                                       "zenoh": {"listen": [endpoint], "credentials": str(creds)}},
+                           "cells": {"motta": ops.sim_cell("t-creds")}})
+    d = Daemon(config).start()
+    try:
+        mine = tmp_path / "mine.txt"
+        mine.write_text("operator:pw-operator\n")
+        assert main(["status", "--connect", endpoint, "--credentials", str(mine), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["cell"] == "motta"
+        wrong = tmp_path / "wrong.txt"
+        wrong.write_text("operator:guess\n")
+        for extra in ([], ["--credentials", str(wrong)]):
+            assert main(["status", "--connect", endpoint, "--timeout", "0.5", *extra]) == 2
+            assert "no calsvc daemon answers" in capsys.readouterr().err
+    finally:
+        d.stop()

@@ -281,6 +281,27 @@ def test_unauthenticated_clients_get_nothing(mesh: Mesh, who: str) -> None:
         session.close()
 
 
+def test_a_password_counts_only_with_its_own_certificate(mesh: Mesh) -> None:
+    """Usernames are tied to certificate names: a viewer's certificate with the operator's password
+    (or the reverse) matches no subject, so it gets no rights at all, least of all to move a robot."""
+    operator = mesh.open("operator")
+    try:
+        for user, cert in (("operator", "viewer"), ("viewer", "operator"), ("operator", "cell-a")):
+            try:
+                session = mesh.open(user, cert=cert)
+            except zenoh.ZError:
+                continue  # refused at open: nothing either
+            try:
+                assert no_reply(session, keys.key("cell-a", keys.CAMPAIGN_START), CampaignStart(), timeout=1.0)
+                assert no_reply(session, keys.key("cell-a", keys.ESTOP), timeout=1.0)
+                assert no_reply(session, keys.key("cell-a", keys.STATUS), timeout=1.0)
+            finally:
+                session.close()
+        assert status(operator, "cell-a").state == "idle"  # nothing was started
+    finally:
+        operator.close()
+
+
 def test_refusals_are_at_session_open(mesh: Mesh) -> None:
     """Authentication happens before any key is touched: every bad client fails to open at all."""
     for kw in ({"user": None, "cert": "operator"}, {"user": "operator", "password": "guess"},

@@ -93,6 +93,9 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="the daemon's calsvc.toml (its zenoh section is used)")
     p.add_argument("--zenoh-config", type=Path,
                    help="a zenoh JSON5 client configuration (a site mesh: TLS certificates, user/password)")
+    p.add_argument("--credentials", type=Path, default=None,
+                   help="a file holding one `user:password` line, for a daemon that asks for credentials "
+                   "([service.zenoh] credentials); default $CALSVC_CREDENTIALS")
     p.add_argument("--cell", help="cell name (default: the only cell that is alive)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for a reply")
     p.add_argument("--json", action="store_true", help="machine-readable output")
@@ -187,6 +190,10 @@ class Client:
             zconf = ZenohConfig(listen=[], connect=[args.connect or DEFAULT_ENDPOINT])
         if args.connect and args.config is not None:
             zconf = zconf.model_copy(update={"connect": [args.connect]})
+        user, password = _credentials(getattr(args, "credentials", None))
+        if user is not None:
+            zconf = zconf.model_copy(update={"overrides": {**zconf.overrides, "transport/auth/usrpwd/user": user,
+                                                          "transport/auth/usrpwd/password": password}})
         if getattr(args, "zenoh_config", None) is not None:
             try:
                 native = zenoh.Config.from_file(str(args.zenoh_config))
@@ -217,7 +224,8 @@ class Client:
             return cells[0]
         self.close()
         if not cells:
-            raise UsageError("no calsvc daemon answers (is `calsvc serve` running? check --connect)")
+            raise UsageError("no calsvc daemon answers (is `calsvc serve` running? check --connect; a daemon "
+                             "that asks for credentials needs --credentials)")
         raise UsageError(f"several cells are alive ({', '.join(cells)}): choose one with --cell")
 
     def cells(self) -> list[str]:
@@ -247,6 +255,24 @@ class Client:
 
 BAD_INPUT_CODES = ("bad_request", "invalid", "not_found")
 """Error replies that mean the request was wrong (exit 2), not that something failed (exit 1)."""
+
+
+def _credentials(path: Path | None) -> tuple[str | None, str | None]:
+    """The `user:password` of a credentials file (or $CALSVC_CREDENTIALS); (None, None) without one."""
+    import os
+
+    if path is None and os.environ.get("CALSVC_CREDENTIALS"):
+        path = Path(os.environ["CALSVC_CREDENTIALS"])
+    if path is None:
+        return None, None
+    try:
+        line = next((ln.strip() for ln in path.read_text().splitlines() if ln.strip()), "")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: cannot read the credentials: {getattr(exc, 'strerror', None) or exc}") from None
+    user, sep, password = line.partition(":")
+    if not sep or not user or not password:
+        raise UsageError(f"{path}: expected one line user:password")
+    return user, password
 
 
 class CommandFailed(Exception):
