@@ -122,7 +122,10 @@ def test_daemon_unit_hardening() -> None:
         "Service.RestrictSUIDSGID": ["yes"], "Service.CapabilityBoundingSet": [""], "Service.AmbientCapabilities": [""],
         "Service.SystemCallArchitectures": ["native"], "Service.SupplementaryGroups": ["dialout"],
         "Service.UMask": ["0077"], "Service.DevicePolicy": ["closed"],
-        "Service.DeviceAllow": ["char-ttyS rw", "char-ttyUSB rw", "char-ttyACM rw"],
+        "Service.DeviceAllow": ["char-ttyS rw", "char-ttyUSB rw", "char-ttyACM rw", "/dev/ptmx rw", "char-pts rw"],
+        # Loopback only unless a drop-in allows the mesh and device subnets; local-only with credentials.
+        "Service.IPAddressDeny": ["any"], "Service.IPAddressAllow": ["localhost"],
+        "Service.LoadCredential": ["credentials.txt:/etc/calsvc/secrets/credentials.txt"],
     }
     for key, values in want.items():
         assert d.get(key) == values, f"{key}: {d.get(key)}"
