@@ -6,10 +6,15 @@
 3. random and mutated frames per protocol decoder: only typed errors;
 4. the corpus of broken configs, observation/pose files and zenoh payloads: one clear line each;
 5. injected outliers: flagged by the robust fit, parameters vs a fit on clean data;
-6. load: subscribers and requests per second on loopback against a running campaign.
+6. load: subscribers and requests per second on loopback against a running campaign;
+7. e-stop: a moving campaign stopped with every kind of payload (empty, JSON, "STOP", [], non-UTF-8, ...);
+8. races: pause and resume sent together from two sessions, N times: 0 moving while paused;
+9. journal: the journal's data lost after a crash (-wal deleted, truncated, emptied): refused at start;
+10. disk: the journal's disk full mid-campaign, then freed; a read-only state dir before a move.
 Every scenario also counts the robot moves outside the cell's limits (sent and received).
 
-    .venv/bin/python benchmarks/faults.py [--quick] [--json] [--only serial,kills,fuzz,corpus,outliers,load]
+    .venv/bin/python benchmarks/faults.py [--quick] [--json]
+        [--only serial,kills,fuzz,corpus,outliers,load,estop,races,journal,disk] [--races N]
 """
 
 from __future__ import annotations
@@ -133,11 +138,58 @@ def load(seconds: float, poses: int) -> dict[str, Any]:
     return fig
 
 
+def estop() -> list[dict[str, Any]]:
+    from calsvc.faults import ops
+
+    rows = ops.estop_payloads(Path(tempfile.mkdtemp()))
+    print(f"  {'payload':24s} {'answer':8s} {'reply ms':>9s} {'status':8s} {'moves after':>11s}  reason")
+    for r in rows:
+        print(f"  {r['payload']:24s} {r['answer'][:8]:8s} {r['reply_seconds'] * 1e3:9.1f} {r['status']:8s} "
+              f"{r['moves_after_reply']:11d}  {r['reason']}")
+    return rows
+
+
+def races(n: int) -> dict[str, Any]:
+    from calsvc.faults import ops
+
+    fig = ops.pause_resume_races(Path(tempfile.mkdtemp()), n)
+    print(f"  {fig['races']} pause || resume races from two sessions: ended paused {fig['ended_paused']}, "
+          f"running {fig['races'] - fig['ended_paused']}; moving while paused {fig['moving_while_paused']}; "
+          f"gate/status/journal disagreeing {fig['state_disagreements']} ({fig['seconds']:.1f} s)")
+    return fig
+
+
+def journal_loss() -> dict[str, str]:
+    from calsvc.faults import ops
+
+    out = ops.journal_loss(Path(tempfile.mkdtemp()))
+    for case, verdict in out.items():
+        head, _, why = verdict.partition(": ")
+        print(f"  {case}: {head}: {why.split('journal.sqlite: ', 1)[-1][:150]}...")
+    return out
+
+
+def disk() -> dict[str, Any]:
+    from calsvc.faults import ops
+
+    fig = ops.disk_full(Path(tempfile.mkdtemp()), poses=60, fill_at=20)
+    full, ro = fig["full"], fig["read_only"]
+    print(f"  disk full at pose 20: {full['paused_status']} ({full['reason'].split('cannot write: ')[-1]}); moves while "
+          f"paused {full['moves_while_paused_full']}; a resume while still full moved {full['moves_of_that_resume']} "
+          f"and paused again; freed and resumed: {full['final']}, {full['measured']} measured + {full['skipped']} "
+          f"skipped of {full['total']}, {full['observation_poses']} poses with observations")
+    print(f"  read-only before a move: paused ({ro['reason']}); resume refused "
+          f"({ro['resume_while_read_only'].split(': ', 1)[-1]}); moves while read-only {ro['moves_while_read_only']}; "
+          f"writable again and resumed: {ro['final']}, {ro['measured']} + {ro['skipped']} of {ro['total']}")
+    return fig
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="the test-suite sizes")
     parser.add_argument("--json", action="store_true", help="also write the figures as JSON to stdout at the end")
-    parser.add_argument("--only", default="serial,kills,fuzz,corpus,outliers,load")
+    parser.add_argument("--only", default="serial,kills,fuzz,corpus,outliers,load,estop,races,journal,disk")
+    parser.add_argument("--races", type=int, default=1000, help="pause || resume races (--quick: 100)")
     args = parser.parse_args()
     import logging
 
@@ -155,6 +207,10 @@ def main() -> int:
         ("corpus", "broken inputs", corpus),
         ("outliers", "outliers (5 % of the measurements)", lambda: outliers([5] if quick else [5, 6, 7, 8, 9], 0.05)),
         ("load", "load on loopback", lambda: load(2.0 if quick else 10.0, 200 if quick else 900)),
+        ("estop", "e-stop with every kind of payload, campaign moving", estop),
+        ("races", "pause || resume from two sessions", lambda: races(100 if quick else args.races)),
+        ("journal", "journal data lost after a crash", journal_loss),
+        ("disk", "disk full / read-only state dir", disk),
     ]
     for key, title, fn in steps:
         if key not in only:
