@@ -35,7 +35,7 @@ def main() -> int:
             proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", TEST],
                                   cwd=REPO, capture_output=True, text=True)
             seconds = time.perf_counter() - t0
-            last = (proc.stdout.strip().splitlines() or [""])[-1]
+            last = next((ln for ln in reversed(proc.stdout.splitlines()) if " passed" in ln or " failed" in ln), "")
             results.append({"run": i + 1, "passed": proc.returncode == 0, "seconds": seconds, "summary": last})
             if not args.json:
                 print(f"run {i + 1:3d}: {'pass' if proc.returncode == 0 else 'FAIL'}  {seconds:6.1f} s  {last}",
