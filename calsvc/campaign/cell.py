@@ -146,13 +146,13 @@ class CellRuntime:
                 ("instrument", name, table)
                 for (_k, _d, name), table in zip(self.device_names[1:], self.config.instruments, strict=True)]
             for kind, name, table in tables:
-                old = devices.robot if name == "robot" else devices.instruments[name]
+                old: Any = devices.robot if name == "robot" else devices.instruments[name]
                 try:
                     old.close()
                 except Exception as exc:  # a dead link may fail to close: it is reopened anyway
                     log.debug("cell %s: close %s before reconnecting: %s", self.name, name, exc)
                 resolved = _resolve(table, self._addresses)
-                device = old if resolved == _resolve(table, self._built.get(name, {})) else \
+                device: Any = old if resolved == _resolve(table, self._built.get(name, {})) else \
                     self.reg.build(kind, resolved)
                 try:
                     device.connect()

@@ -95,6 +95,6 @@ def _main(argv: Sequence[str] | None) -> int:
 
 if __name__ == "__main__":
     # Run the imported module's main, so UsageError here is the class the command modules raise.
-    from calsvc.cli.main import main as _main
+    from calsvc.cli.main import main as _entry
 
-    sys.exit(_main())
+    sys.exit(_entry())

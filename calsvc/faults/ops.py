@@ -14,7 +14,7 @@ import shutil
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -106,7 +106,7 @@ def sim_daemon(state_dir: Path, **extra: Any) -> Iterator[Cell]:
     try:
         yield cell
     finally:
-        session.close()
+        session.close()  # type: ignore[no-untyped-call]
         daemon.stop()
 
 
@@ -189,7 +189,7 @@ def pause_resume_races(workdir: Path, races: int, window: float = 0.01, poses: i
                     moving_paused += 1
                 call(cell.session, cell.key(keys.CAMPAIGN_RESUME), CampaignRef(campaign=info.id), CampaignInfo)
         for s in other_sessions:
-            s.close()
+            s.close()  # type: ignore[no-untyped-call]
     return {"races": races, "ended_paused": ended_paused, "moving_while_paused": moving_paused,
             "state_disagreements": disagree, "seconds": time.perf_counter() - t_start}
 
@@ -210,12 +210,15 @@ def journal_loss(workdir: Path) -> dict[str, str]:
         cell.wait(second.id, ("done",), timeout=60)
         shutil.copytree(base / "state", base / "crashed", ignore=shutil.ignore_patterns("daemon.lock"))
     (base / "crashed" / "results" / CELL / info.id).mkdir(parents=True, exist_ok=True)
-    cases = {
+    def empty_everything(d: Path) -> None:
+        (d / "journal.sqlite").write_bytes(b"")
+        (d / "journal.sqlite-wal").unlink(missing_ok=True)
+        (d / "journal.sqlite.meta").unlink()
+
+    cases: dict[str, Callable[[Path], object]] = {
         "-wal deleted": lambda d: (d / "journal.sqlite-wal").unlink(missing_ok=True),
         "journal truncated to 0 bytes": lambda d: (d / "journal.sqlite").write_bytes(b""),
-        "journal and sidecar replaced by an empty journal": lambda d: (
-            (d / "journal.sqlite").write_bytes(b""), (d / "journal.sqlite-wal").unlink(missing_ok=True),
-            (d / "journal.sqlite.meta").unlink()),
+        "journal and sidecar replaced by an empty journal": empty_everything,
     }
     for name, damage in cases.items():
         state = base / name.replace(" ", "-")
@@ -299,8 +302,10 @@ def main() -> None:  # pragma: no cover - a quick manual run
 
     tmp = Path(tempfile.mkdtemp())
     which = sys.argv[1] if len(sys.argv) > 1 else "races"
-    result: Any = {"races": lambda: pause_resume_races(tmp, 50), "estop": lambda: estop_payloads(tmp),
-                   "journal": lambda: journal_loss(tmp), "disk": lambda: disk_full(tmp)}[which]()
+    runs: dict[str, Callable[[], Any]] = {"races": lambda: pause_resume_races(tmp, 50),
+                                          "estop": lambda: estop_payloads(tmp),
+                                          "journal": lambda: journal_loss(tmp), "disk": lambda: disk_full(tmp)}
+    result = runs[which]()
     print(json.dumps(result, indent=2))
 
 
