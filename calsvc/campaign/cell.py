@@ -8,19 +8,24 @@ import os
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calsvc.bus.messages import CampaignInfo, CampaignStart, DeviceState, ErrorCode, Stats
+from calsvc.campaign import verify
 from calsvc.campaign.engine import Devices, Emit, Runner
 from calsvc.campaign.journal import ACTIVE, CampaignRow, Journal, JournalWriteError
-from calsvc.campaign.plans import FilePlan, PlanError, PlannedPose, PlanSpec, expand
+from calsvc.campaign.plans import CartesianPlan, FilePlan, Iso9283Plan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model
+from calsvc.core.calibrated import CalibratedModel
 from calsvc.core.chain import SerialChain
+from calsvc.io.modelfile import FILENAME as MODEL_FILE
+from calsvc.io.modelfile import read_model_file
+from calsvc.io.observations import InputError
 from calsvc.plugins import Registry
 
 log = logging.getLogger("calsvc.cell")
@@ -47,6 +52,8 @@ class Calibration:
     base: np.ndarray
     markers: dict[str, np.ndarray]
     report: dict[str, Any]
+    model: CalibratedModel | None = None
+    """Every identified term (model.json): compliance and cyclic joint errors for compensation."""
 
 
 class CellRuntime:
@@ -81,12 +88,10 @@ class CellRuntime:
             self.device_names.append(("instrument", str(table["driver"]), name))
         if self.config.sim is not None:
             from calsvc.sim import World, worlds
-            from calsvc.sim.cells import preset
 
             sim = self.config.sim
             try:
-                self.world = worlds.put(sim.world or self.name,
-                                        World(preset(sim.preset, seed=sim.seed, time_scale=sim.time_scale)))
+                self.world = worlds.put(sim.world or self.name, World(sim.world_config()))
                 for emu_name, options in sim.emulators.items():
                     emulator = self.reg.get("emulator", emu_name)(self.world, **options)
                     self._addresses[emu_name] = emulator.start()
@@ -191,7 +196,7 @@ class CellRuntime:
         if self.devices is None:
             return "fault", self.error
         runner = self.runner
-        if runner is not None and runner.alive and runner.status in ("running", "paused", "identifying"):
+        if runner is not None and runner.alive and runner.status in ("running", "paused", "identifying", "verifying"):
             return runner.status, runner.reason
         return "idle", ""
 
@@ -243,6 +248,7 @@ class CellRuntime:
         well inside the client's wait, or refused: never run after the client gave up)."""
         specs: list[tuple[PlanSpec, str]] = [(s, "calibration") for s in request.calibration]
         specs += [(s, "validation") for s in request.validation]
+        specs += [(s, "verification") for s in request.verification]
         ik = sum(_ik_poses(spec) for spec, _ in specs)
         if ik > MAX_IK_POSES:
             raise PlanError(f"the plans ask for {ik} Cartesian poses (IK on the nominal model); at most "
@@ -250,15 +256,22 @@ class CellRuntime:
         deadline = time.monotonic() + PLAN_SECONDS
         poses: list[PlannedPose] = []
         for spec, pose_set in specs:
-            if isinstance(spec, FilePlan):
+            if isinstance(spec, FilePlan | CartesianPlan) and spec.path is not None:
                 spec = spec.model_copy(update={"path": str(self.plan_file(spec.path))})
+            planned: list[PlannedPose] = []
             for pose in expand(spec, self.safety, pose_set):  # type: ignore[arg-type]
-                poses.append(pose)
-                if len(poses) > MAX_POSES:
+                planned.append(pose)
+                if len(poses) + len(planned) > MAX_POSES:
                     raise PlanError(f"the plans produce more than {MAX_POSES} poses: split the campaign")
                 if time.monotonic() > deadline:
-                    raise PlanError(f"expanding the plans took over {PLAN_SECONDS:g} s ({len(poses)} poses so "
-                                    "far): nothing was started; send fewer poses or joint targets")
+                    raise PlanError(f"expanding the plans took over {PLAN_SECONDS:g} s "
+                                    f"({len(poses) + len(planned)} poses so far): nothing was started; "
+                                    "send fewer poses or joint targets")
+            if pose_set == "verification":
+                planned = verify.with_targets(planned, self.safety)
+                if self.config.verify.nominal or isinstance(spec, Iso9283Plan):
+                    poses.extend(replace(p, set=verify.NOMINAL) for p in planned)
+            poses.extend(planned)
         return poses
 
     def plan_file(self, name: str) -> Path:
@@ -285,7 +298,9 @@ class CellRuntime:
                      "robot": self.source.chain.name, "markers": list(self.config.markers),
                      "instruments": list(self.devices.instruments), "poses": len(poses),
                      "calibration": sum(p.set == "calibration" for p in poses),
-                     "validation": sum(p.set == "validation" for p in poses)}
+                     "validation": sum(p.set == "validation" for p in poses),
+                     "verification": sum(p.set in verify.SETS for p in poses),
+                     "targets": {str(i): list(p.target) for i, p in enumerate(poses) if p.target is not None}}
             self.journal.create(cid, self.name, request.seed, json.loads(request.model_dump_json()), poses, start)
             self.emit("documents", _doc(cid, "start", start))
             self._spawn(cid)
@@ -300,7 +315,7 @@ class CellRuntime:
             if self.devices is None or (self.runner is not None and self.runner.alive):
                 return
             for row in self.journal.active(self.name):
-                if row.status == "identifying":
+                if row.status in ("identifying", "verifying"):
                     self._write_status(row.id, "running")
                 hold = not self.config.auto_resume and row.status != "paused"
                 log.info("cell %s: campaign %s (%s) %s", self.name, row.id, row.status,
@@ -385,8 +400,14 @@ class CellRuntime:
             return se3.transform(se3.quat_to_matrix(np.array(d["quaternion"])), np.array(d["xyz"]))
 
         markers = {m: pose(v) for m, v in report["markers"].items()}
+        model = None
+        if (out / MODEL_FILE).exists():
+            try:
+                model = read_model_file(out)
+            except InputError as exc:
+                log.warning("cell %s: compensating with the geometry only: %s", self.name, exc)
         self.calibration = Calibration(row.id, out, chain, pose(report["base_in_measurement"]),
-                                       {m: t[:3, 3] for m, t in markers.items()}, report)
+                                       {m: t[:3, 3] for m, t in markers.items()}, report, model)
 
 
 def _ik_poses(spec: Any) -> int:

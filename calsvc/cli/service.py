@@ -49,11 +49,19 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     start.add_argument("--validation", type=int, default=30, help="fresh random validation poses (0: none)")
     start.add_argument("--seed", type=int, default=0)
     start.add_argument("--no-identify", action="store_true", help="only measure")
+    start.add_argument("--verify", type=int, default=0, metavar="N",
+                       help="after identification: N fresh random targets moved to with the nominal model and with "
+                       "the compensation, measured (the measured 'after')")
+    start.add_argument("--targets", type=Path, metavar="FILE",
+                       help="verification targets: CSV x,y,z[,qx,qy,qz,qw][,region] (m, robot base frame)")
+    start.add_argument("--iso9283", type=int, nargs="?", const=30, default=None, metavar="CYCLES",
+                       help="verification: the ISO 9283 pose test (largest cube, P1..P5, 30 cycles), before and after")
     start.add_argument("--watch", action="store_true", help="then watch it to the end")
     start.set_defaults(func=run_start)
     for verb, helptext in (("watch", "live progress and error figures"), ("pause", "pause at the next pose"),
                            ("resume", "resume a paused campaign"), ("abort", "abort (stops the robot)"),
-                           ("list", "every campaign of the cell"), ("export", "write the observation CSVs")):
+                           ("list", "every campaign of the cell"), ("export", "write the observation CSVs"),
+                           ("results", "figures, skipped poses with reasons, the result directory")):
         v = csub.add_parser(verb, help=helptext)
         _client_args(v)
         if verb != "list":
@@ -62,6 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             v.add_argument("--out", type=Path, default=Path("."), help="directory for <id>-calibration.csv etc.")
             v.add_argument("--instrument", help="instrument (default: the first)")
             v.add_argument("--journal", type=Path, help="read a journal file directly instead of asking the daemon")
+        if verb == "results":
+            v.add_argument("--poses", action="store_true", help="list every pose, not only the skipped ones")
         v.set_defaults(func=run_verb)
 
     d = sub.add_parser("demo", help="the whole job on emulated devices: ABB IRB2000 + ROMER (default), or an "
@@ -333,7 +343,7 @@ def _print_skips(info: Any, indent: str = "    ") -> None:
 # --- campaign -----------------------------------------------------------------------------------
 def start_request(args: argparse.Namespace) -> Any:
     from calsvc.bus.messages import CampaignStart
-    from calsvc.campaign.plans import JointsPlan, MottaPlan, RandomPlan
+    from calsvc.campaign.plans import CartesianPlan, Iso9283Plan, JointsPlan, MottaPlan, RandomPlan
 
     if not 1 <= args.count <= 100000:
         raise UsageError(f"--count {args.count}: the random plan needs 1 to 100000 poses")
@@ -356,8 +366,29 @@ def start_request(args: argparse.Namespace) -> Any:
         calibration = [RandomPlan(count=args.count, seed=args.seed)]
     else:
         calibration = [MottaPlan(seed=args.seed)]
+    verification: list[Any] = []
+    if args.verify < 0:
+        raise UsageError("--verify: the number of verification targets must be 0 or more")
+    if args.verify:
+        verification.append(RandomPlan(count=args.verify, seed=args.seed + 2000))
+    if args.targets is not None:
+        from calsvc.campaign.plans import PlanError, read_targets
+
+        try:  # read here and send the targets: the daemon may run on another machine
+            rows, regions = read_targets(args.targets)
+        except PlanError as exc:
+            raise UsageError(str(exc)) from None
+        if not rows:
+            raise UsageError(f"{args.targets}: no targets")
+        verification.append(CartesianPlan(targets=rows, regions=regions))
+    if args.iso9283 is not None:
+        if args.iso9283 < 1:
+            raise UsageError("--iso9283: at least one cycle")
+        verification.append(Iso9283Plan(cycles=args.iso9283, seed=args.seed))
+    if verification and args.no_identify:
+        raise UsageError("--verify, --targets and --iso9283 run after identification: drop --no-identify")
     return CampaignStart(calibration=calibration, validation=validation, seed=args.seed,
-                         identify=not args.no_identify)
+                         identify=not args.no_identify, verification=verification)
 
 
 def read_pose_file(path: Path) -> dict[str, list[list[float]]]:
@@ -429,6 +460,8 @@ def run_verb(args: argparse.Namespace) -> int:
             return 0 if final.status == "done" else 1
         if args.verb == "export":
             return _export(client, args)
+        if args.verb == "results":
+            return _results(client, args)
         suffix = {"pause": keys.CAMPAIGN_PAUSE, "resume": keys.CAMPAIGN_RESUME, "abort": keys.CAMPAIGN_ABORT}[args.verb]
         request = CampaignAbort(campaign=args.campaign) if args.verb == "abort" else CampaignRef(campaign=args.campaign)
         info = client.call(suffix, request, CampaignInfo, timeout=max(args.timeout, 35.0))
@@ -460,6 +493,30 @@ def _export(client: Client, args: argparse.Namespace) -> int:
             print(f"{pose_set}: {path}")
         if not written:
             print(f"campaign {res.campaign.id} has no observations yet")
+    return 0
+
+
+def _results(client: Client, args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from calsvc.bus import keys
+    from calsvc.bus.messages import CampaignResults, ResultsRequest
+
+    res = client.call(keys.CAMPAIGN_RESULTS, ResultsRequest(campaign=args.campaign), CampaignResults)
+    if args.json:
+        _print_json(res)
+        return 0
+    print_summary(res.campaign, Console())
+    shown = [p for p in res.poses if args.poses or p.status == "skipped"]
+    for pose in shown:
+        where = pose.set + (f"/{pose.region}" if pose.region else "")
+        print(f"pose {pose.idx:4d} {where:16s} {pose.status:9s} {pose.reason}".rstrip())
+    report = res.report or {}
+    if "identifiable" in report:
+        print(f"{report['identifiable']} of {report.get('candidates', '?')} parameters identifiable, "
+              f"condition number {report.get('condition_number', float('nan')):.3g}")
+    for warning in report.get("warnings", []):
+        print(f"warning: {warning}")
     return 0
 
 
@@ -550,7 +607,7 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
                         printed.append(msg.status)
                     bar.update(task, completed=msg.done, description=f"{campaign} {msg.status}",
                                figures=_figures(msg))
-                if not msgs or msgs[-1].status in FINAL or msgs[-1].status in ("paused", "identifying"):
+                if not msgs or msgs[-1].status in FINAL or msgs[-1].status in ("paused", "identifying", "verifying"):
                     info = status()
                     if info.status == "paused" and not as_json:
                         bar.update(task, description=f"{campaign} paused: {info.reason}")
@@ -596,11 +653,14 @@ def print_summary(info: Any, console: Any) -> None:
         table = Table(title="position error (mm)")
         for col in ("set", "", "mean", "RMS", "max", "std", "n"):
             table.add_column(col, justify="left" if col in ("set", "") else "right")
+        labels = {"verification": {"before": "nominal moves", "after": "verified", "residual": "model residual"}}
         for s, phases in info.statistics.items():
-            for phase in ("before", "after"):
+            for phase in ("before", "after", "residual"):
+                if phase not in phases:
+                    continue
                 st = phases[phase]
-                table.add_row(s, phase, *(f"{v * 1e3:.4f}" for v in (st.mean, st.rms, st.max, st.std)),
-                              str(st.count))
+                table.add_row(s, labels.get(s, {}).get(phase, phase),
+                              *(f"{v * 1e3:.4f}" for v in (st.mean, st.rms, st.max, st.std)), str(st.count))
         console.print(table)
     if info.result_dir:
         console.print(f"results: {info.result_dir}", markup=False, highlight=False)
