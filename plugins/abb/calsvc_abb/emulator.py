@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import os
-import select
-import threading
 import time
-import tty
 from typing import ClassVar
 
 import numpy as np
 from calsvc_protocols import adlp10
 
 from calsvc.sim.world import World
+from calsvc.transport import PtyServer
 from calsvc_abb.controller import Controller
 
 
@@ -58,11 +55,11 @@ class S3Emulator:
         self.corrupted = 0
         self._rng = np.random.default_rng(seed)
         self._held: list[tuple[float, bytes]] = []
-        self._master: int | None = None
-        self._slave: int | None = None
-        self._thread: threading.Thread | None = None
-        self._running = threading.Event()
-        self.path = ""
+        self.line = PtyServer(self._step, name="abb-s3 emulator", poll=0.01)
+
+    @property
+    def path(self) -> str:
+        return self.line.path
 
     @property
     def fault(self) -> int:
@@ -73,28 +70,10 @@ class S3Emulator:
         self.controller.fault = code
 
     def start(self) -> str:
-        if self._thread is not None:
-            return self.path
-        master, slave = os.openpty()
-        # Raw line discipline: no echo, no CR/LF mangling, no signals; bytes pass unchanged.
-        tty.setraw(slave)
-        tty.setraw(master)
-        self._master, self._slave = master, slave
-        self.path = os.ttyname(slave)
-        self._running.set()
-        self._thread = threading.Thread(target=self._serve, name=f"abb-s3 emulator {self.path}", daemon=True)
-        self._thread.start()
-        return self.path
+        return self.line.start()
 
     def stop(self) -> None:
-        self._running.clear()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        for fd in (self._master, self._slave):
-            if fd is not None:
-                os.close(fd)
-        self._master = self._slave = None
+        self.line.stop()
 
     def __enter__(self) -> S3Emulator:
         self.start()
@@ -104,30 +83,20 @@ class S3Emulator:
         self.stop()
 
     # --- the serving thread -------------------------------------------------------------------
-    def _serve(self) -> None:
-        master = self._master
-        assert master is not None
-        while self._running.is_set():
-            readable, _, _ = select.select([master], [], [], 0.01)
-            data = b""
-            if readable:
-                try:
-                    data = os.read(master, 4096)
-                except OSError:  # no process has the slave open right now
-                    time.sleep(0.01)
-            if self.silent:
-                self._held.clear()
-                self.link.frames_to_send()
-                continue
-            events = self.link.receive_data(data, time.monotonic())
-            self._transmit(master, time.monotonic())  # the link ACKs before the controller works
-            for event in events:
-                if isinstance(event, adlp10.Received):
-                    self.requests += 1
-                    self.link.send(self.controller.handle(event.payload), time.monotonic())
-            self._transmit(master, time.monotonic())
+    def _step(self, data: bytes) -> None:
+        if self.silent:
+            self._held.clear()
+            self.link.frames_to_send()
+            return
+        events = self.link.receive_data(data, time.monotonic())
+        self._transmit(time.monotonic())  # the link ACKs before the controller works
+        for event in events:
+            if isinstance(event, adlp10.Received):
+                self.requests += 1
+                self.link.send(self.controller.handle(event.payload), time.monotonic())
+        self._transmit(time.monotonic())
 
-    def _transmit(self, master: int, now: float) -> None:
+    def _transmit(self, now: float) -> None:
         for frame in self.link.frames_to_send():
             self._held.append((now + self.delay, frame))
         due = [frame for t, frame in self._held if t <= now]
@@ -139,7 +108,7 @@ class S3Emulator:
             if self._rng.random() < self.corrupt_rate:
                 self.corrupted += 1
                 frame = self._corrupt(frame)
-            os.write(master, frame)
+            self.line.write(frame)
 
     def _corrupt(self, frame: bytes) -> bytes:
         damaged = bytearray(frame)

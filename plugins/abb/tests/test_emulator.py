@@ -227,8 +227,7 @@ def test_stale_bytes_in_the_line_are_harmless(emulator: S3Emulator) -> None:
     first.connect()  # ENQ 0, READ_INFO 1: the controller's last delivered frame is 1
     first.close()
     # left unread from an earlier session: an ACK 0 and a stray reply
-    assert emulator._master is not None
-    os.write(emulator._master, encode_frame(Frame(Kind.ACK, 0)) + encode_frame(Frame(Kind.DATA, 7, b"\x86\x02\x00\x00\x00")))
+    assert emulator.line.write(encode_frame(Frame(Kind.ACK, 0)) + encode_frame(Frame(Kind.DATA, 7, b"\x86\x02\x00\x00\x00")))
     time.sleep(0.05)
     second = S3Robot(S3Robot.Config(port=emulator.path, **fast()))
     second.connect()

@@ -12,11 +12,7 @@ sent), ``delay`` (seconds before each reply).
 
 from __future__ import annotations
 
-import os
-import select
-import threading
 import time
-import tty
 from typing import ClassVar
 
 from calsvc_protocols.errors import ChecksumError, FramingError
@@ -43,7 +39,7 @@ from calsvc_protocols.romer import (
 )
 
 from calsvc.sim.world import World
-from calsvc.transport import FaultKnobs, flip_one_byte
+from calsvc.transport import FaultKnobs, PtyServer, flip_one_byte
 
 
 class RomerEmulator(FaultKnobs):
@@ -87,34 +83,19 @@ class RomerEmulator(FaultKnobs):
         self._next_emit = 0.0
         self._point_id = 0
         self._t0 = time.monotonic()
-        self._fds: tuple[int, int] | None = None
-        self._thread: threading.Thread | None = None
-        self._stopping = threading.Event()
-        self.path = ""
+        self._reader = CommandReader()
+        self.line = PtyServer(self._step, name="romer-emulator")
+
+    @property
+    def path(self) -> str:
+        return self.line.path
 
     # --- lifecycle ------------------------------------------------------------------------------
     def start(self) -> str:
-        if self._thread is not None:
-            return self.path
-        master, slave = os.openpty()
-        tty.setraw(slave)  # a serial line: no echo, no CR/LF translation
-        os.set_blocking(master, False)  # a full line buffer loses bytes, like a UART overrun
-        self._fds = (master, slave)  # holding the slave open keeps the master readable between clients
-        self.path = os.ttyname(slave)
-        self._stopping.clear()
-        self._thread = threading.Thread(target=self._serve, name=f"romer-emulator {self.path}", daemon=True)
-        self._thread.start()
-        return self.path
+        return self.line.start()
 
     def stop(self) -> None:
-        self._stopping.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._fds is not None:
-            for fd in self._fds:
-                os.close(fd)
-            self._fds = None
+        self.line.stop()
 
     def __enter__(self) -> RomerEmulator:
         self.start()
@@ -124,26 +105,16 @@ class RomerEmulator(FaultKnobs):
         self.stop()
 
     # --- the arm --------------------------------------------------------------------------------
-    def _serve(self) -> None:
-        assert self._fds is not None
-        master = self._fds[0]
-        reader = CommandReader()
-        while not self._stopping.is_set():
-            wait = 0.05
-            if self.streaming:
-                wait = max(0.0, min(wait, self._next_emit - time.monotonic()))
-            ready, _, _ = select.select([master], [], [], wait)
-            if ready:
-                try:
-                    reader.feed(os.read(master, 4096))
-                except (BlockingIOError, InterruptedError):
-                    pass
-                except OSError:  # EIO while no client holds the line
-                    time.sleep(0.01)
-                self._handle_all(reader)
-            if self.streaming and time.monotonic() >= self._next_emit:
-                self._next_emit += 1.0 / self._rate
-                self._reply(self._point(Source.STREAM, "STR"))
+    def _step(self, data: bytes) -> float | None:
+        if data:
+            self._reader.feed(data)
+            self._handle_all(self._reader)
+        if not self.streaming:
+            return None
+        if time.monotonic() >= self._next_emit:
+            self._next_emit += 1.0 / self._rate
+            self._reply(self._point(Source.STREAM, "STR"))
+        return max(0.0, min(0.05, self._next_emit - time.monotonic()))
 
     def _handle_all(self, reader: CommandReader) -> None:
         while True:
@@ -206,9 +177,5 @@ class RomerEmulator(FaultKnobs):
 
     def _reply(self, reply: Reply) -> None:
         line = self.faulted(encode(reply))
-        if line is None or self._fds is None:
-            return
-        try:
-            os.write(self._fds[0], line)
-        except (BlockingIOError, OSError):
+        if line is not None and not self.line.write(line):
             self.stats["replies"] -= 1  # the line buffer was full: lost like a UART overrun
