@@ -13,6 +13,7 @@ import site
 import subprocess
 import sys
 import sysconfig
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -24,12 +25,17 @@ from calsvc.plugins import Instrument, PluginLoadError, Registry
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
-def _installed(dist: str) -> bool:
+def _installed(dist: str, folder: Path | None = None) -> bool:
+    """Installed, with every entry point its pyproject.toml declares now (an older install lacks new ones)."""
     try:
-        importlib.metadata.distribution(dist)
+        installed = importlib.metadata.distribution(dist)
     except importlib.metadata.PackageNotFoundError:
         return False
-    return True
+    if folder is None:
+        return True
+    declared = tomllib.loads((folder / "pyproject.toml").read_text())["project"].get("entry-points", {})
+    have = {(ep.group, ep.name) for ep in installed.entry_points}
+    return all((group, name) in have for group, eps in declared.items() for name in eps)
 
 
 def _pip_install_editable(path: Path) -> None:
@@ -48,7 +54,7 @@ def installed_examples() -> Iterator[None]:
     fresh = False
     for dist, folder in [("calsvc-example-plugin", "calsvc-example-plugin"),
                          ("calsvc-broken-plugin", "calsvc-broken-plugin")]:
-        if not _installed(dist):
+        if not _installed(dist, EXAMPLES / folder):
             _pip_install_editable(EXAMPLES / folder)
             fresh = True
     if fresh:  # make this already-running interpreter see the new editable installs
@@ -95,7 +101,33 @@ def test_the_example_plugins_own_tests_pass() -> None:
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-o", "addopts=--import-mode=importlib",
                            "-p", "no:cacheprovider", str(tests)], capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "3 passed" in done.stdout
+    assert "14 passed" in done.stdout  # csv-replay 3; ascii-arm 3 scripted + 8 of calsvc's RobotConformance
+
+
+def test_the_example_robot_and_its_emulator_drive_a_simulated_world() -> None:
+    import numpy as np
+
+    from calsvc.plugins import Emulator, RobotDriver
+    from calsvc.testing import make_world
+
+    reg = Registry()
+    assert reg.entries["robot"]["ascii-arm"].distribution == "calsvc-example-plugin 0.1.0"
+    world = make_world("irb120")
+    emulator = reg.get("emulator", "ascii-arm")(world, port=0)
+    assert isinstance(emulator, Emulator) and emulator.default_cell == "irb120"
+    address = emulator.start()
+    try:
+        robot = reg.build("robot", {"driver": "ascii-arm", "host": address, "robot": "irb120", "timeout": 0.5})
+        assert isinstance(robot, RobotDriver)
+        robot.connect()
+        target = np.array([0.3, -0.2, 0.25, 0.1, 0.5, -0.4])
+        robot.move_joints(target)
+        robot.wait_settled(5.0)
+        assert np.allclose(world.encoder_joints(), target, atol=1e-6)
+        assert np.allclose(robot.read_joints(), target, atol=1e-6)
+        robot.close()
+    finally:
+        emulator.stop()
 
 
 def test_a_broken_plugin_is_reported_with_its_reason_and_the_others_still_load() -> None:

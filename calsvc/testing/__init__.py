@@ -3,10 +3,11 @@
 - :func:`expected_protocol` / :func:`expected_serial`: replay a scripted byte exchange against a
   driver (:class:`ScriptedTransport`, :class:`ScriptedSerial`) and assert all of it was used;
 - :func:`make_world` and the ``sim_world`` fixture: a simulated cell from a preset;
-- :class:`InstrumentConformance`: the emulator/driver conformance suite, run by subclassing.
+- :class:`InstrumentConformance`, :class:`RobotConformance`: the emulator/driver conformance suites,
+  run by subclassing.
 """
 
-from calsvc.testing.conformance import InstrumentConformance
+from calsvc.testing.conformance import InstrumentConformance, RobotConformance
 from calsvc.testing.protocol import (
     Connections,
     Exchange,
@@ -18,5 +19,5 @@ from calsvc.testing.protocol import (
 )
 from calsvc.testing.worlds import make_world, sim_world
 
-__all__ = ["Connections", "Exchange", "InstrumentConformance", "ScriptError", "ScriptedSerial", "ScriptedTransport",
-           "expected_protocol", "expected_serial", "make_world", "sim_world"]
+__all__ = ["Connections", "Exchange", "InstrumentConformance", "RobotConformance", "ScriptError", "ScriptedSerial",
+           "ScriptedTransport", "expected_protocol", "expected_serial", "make_world", "sim_world"]

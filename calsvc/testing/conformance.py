@@ -26,38 +26,33 @@ the driver's whole retry budget, which must stay under ``fault_deadline`` second
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any, ClassVar
 
 import numpy as np
 import pytest
 
-from calsvc.errors import DeviceError, DeviceTimeout, NotConnected, ProtocolError, Unreachable
-from calsvc.plugins import Emulator, Instrument, Measurement
+from calsvc.errors import DeviceError, DeviceTimeout, LimitViolation, NotConnected, ProtocolError, Unreachable
+from calsvc.plugins import Emulator, Instrument, Measurement, RobotDriver
 from calsvc.sim.world import World
 from calsvc.testing.worlds import make_world
 
 
-class InstrumentConformance:
+class _Conformance:
+    """Fixtures and fault helpers shared by the instrument and robot suites."""
+
     emulator_class: ClassVar[type]
     driver_class: ClassVar[type]
     preset: ClassVar[str] = "motta"
     seed: ClassVar[int] = 0
-    instrument: ClassVar[str | None] = None
-    """The world instrument the emulator serves (None: the emulator's ``instrument`` attribute)."""
-    marker: ClassVar[str | None] = None
-    """The world marker the driver measures (None: the emulator's ``marker`` attribute, else "tcp")."""
     emulator_options: ClassVar[dict[str, Any]] = {}
-    noise_factor: ClassVar[float] = 6.0
-    """A measurement may be off the truth by this many stated sigmas (per axis)."""
-    poses: ClassVar[int] = 3
     fault_deadline: ClassVar[float] = 10.0
+    address: str
 
     def driver_config(self, address: str) -> dict[str, Any]:
         """The driver's config table (``driver`` key included) for an emulator serving at ``address``."""
         raise NotImplementedError("set driver_config(address) in your conformance test class")
 
-    # --- fixtures -----------------------------------------------------------------------------
     @pytest.fixture
     def world(self) -> World:
         return make_world(self.preset, self.seed)
@@ -84,6 +79,51 @@ class InstrumentConformance:
         cls = self.driver_class
         return cls(cls.Config.model_validate(self.driver_config(self.address)))
 
+    def _knob(self, emulator: Any, name: str) -> None:
+        if not hasattr(emulator, name):
+            pytest.skip(f"{type(emulator).__name__} has no fault knob {name!r}")
+
+    def _fails(self, call: Callable[[], Any], *expected: type[DeviceError]) -> DeviceError:
+        start = time.monotonic()
+        with pytest.raises(DeviceError) as info:
+            call()
+        elapsed = time.monotonic() - start
+        assert isinstance(info.value, expected), f"raised {type(info.value).__name__}: {info.value}; " \
+                                                 f"expected one of {[e.__name__ for e in expected]}"
+        assert elapsed < self.fault_deadline, f"took {elapsed:.1f} s to fail (fault_deadline {self.fault_deadline} s)"
+        return info.value
+
+    def _faults_then_recovers(self, emulator: Any, knob: str, value: Any, call: Callable[[], Any],
+                              *expected: type[DeviceError]) -> None:
+        self._knob(emulator, knob)
+        normal = getattr(emulator, knob)
+        setattr(emulator, knob, value)
+        try:
+            self._fails(call, *expected)
+        finally:
+            setattr(emulator, knob, normal)
+        call()
+
+    def _after_reset(self, emulator: Any, call: Callable[[], Any]) -> None:
+        self._knob(emulator, "reset_connections")
+        call()
+        emulator.reset_connections()
+        try:
+            call()
+        except DeviceError as exc:  # the campaign retries a retryable error: the retry must work
+            assert exc.retryable, f"a dropped link gave {type(exc).__name__}, which the campaign never retries"
+            call()
+
+
+class InstrumentConformance(_Conformance):
+    instrument: ClassVar[str | None] = None
+    """The world instrument the emulator serves (None: the emulator's ``instrument`` attribute)."""
+    marker: ClassVar[str | None] = None
+    """The world marker the driver measures (None: the emulator's ``marker`` attribute, else "tcp")."""
+    noise_factor: ClassVar[float] = 6.0
+    """A measurement may be off the truth by this many stated sigmas (per axis)."""
+    poses: ClassVar[int] = 3
+
     def _names(self, emulator: Any) -> tuple[str, str]:
         inst = self.instrument or getattr(emulator, "instrument", None)
         marker = self.marker or getattr(emulator, "marker", None) or "tcp"
@@ -94,20 +134,6 @@ class InstrumentConformance:
         got = [m for m in device.measure([marker]) if m.marker == marker]
         assert len(got) == 1, f"measure([{marker!r}]) returned {got}"
         return got[0]
-
-    def _knob(self, emulator: Any, name: str) -> None:
-        if not hasattr(emulator, name):
-            pytest.skip(f"{type(emulator).__name__} has no fault knob {name!r}")
-
-    def _fails(self, device: Any, marker: str, *expected: type[DeviceError]) -> DeviceError:
-        start = time.monotonic()
-        with pytest.raises(DeviceError) as info:
-            device.measure([marker])
-        elapsed = time.monotonic() - start
-        assert isinstance(info.value, expected), f"raised {type(info.value).__name__}: {info.value}; " \
-                                                 f"expected one of {[e.__name__ for e in expected]}"
-        assert elapsed < self.fault_deadline, f"took {elapsed:.1f} s to fail (fault_deadline {self.fault_deadline} s)"
-        return info.value
 
     # --- the suite ----------------------------------------------------------------------------
     def test_plugin_protocols(self, emulator: Any, device: Any) -> None:
@@ -146,44 +172,90 @@ class InstrumentConformance:
         assert measured == self.poses, f"only {measured} of {self.poses} random poses were in range"
 
     def test_a_silent_device_is_a_timeout(self, emulator: Any, device: Any) -> None:
-        self._knob(emulator, "silent")
         _, marker = self._names(emulator)
-        emulator.silent = True
-        self._fails(device, marker, DeviceTimeout)
-        emulator.silent = False
-        self._measure(device, marker)
+        self._faults_then_recovers(emulator, "silent", True, lambda: self._measure(device, marker), DeviceTimeout)
 
     def test_dropped_answers_are_a_timeout(self, emulator: Any, device: Any) -> None:
-        self._knob(emulator, "drop_rate")
         _, marker = self._names(emulator)
-        emulator.drop_rate = 1.0
-        self._fails(device, marker, DeviceTimeout)
-        emulator.drop_rate = 0.0
-        self._measure(device, marker)
+        self._faults_then_recovers(emulator, "drop_rate", 1.0, lambda: self._measure(device, marker), DeviceTimeout)
 
     def test_corrupted_answers_never_give_a_value(self, emulator: Any, device: Any) -> None:
-        self._knob(emulator, "corrupt_rate")
         _, marker = self._names(emulator)
-        emulator.corrupt_rate = 1.0
-        self._fails(device, marker, ProtocolError, DeviceTimeout)
-        emulator.corrupt_rate = 0.0
-        self._measure(device, marker)
+        self._faults_then_recovers(emulator, "corrupt_rate", 1.0, lambda: self._measure(device, marker),
+                                   ProtocolError, DeviceTimeout)
 
     def test_out_of_range_is_unreachable(self, world: World, emulator: Any, device: Any) -> None:
         inst, marker = self._names(emulator)
         spec = world.instruments[inst]
         world.instruments[inst] = spec.model_copy(update={"noise": spec.noise.model_copy(update={"max_range": 1e-3})})
-        self._fails(device, marker, Unreachable)
-        world.instruments[inst] = spec
+        try:
+            self._fails(lambda: device.measure([marker]), Unreachable)
+        finally:
+            world.instruments[inst] = spec
         self._measure(device, marker)
 
     def test_measures_again_after_the_link_dropped(self, emulator: Any, device: Any) -> None:
-        self._knob(emulator, "reset_connections")
         _, marker = self._names(emulator)
-        self._measure(device, marker)
-        emulator.reset_connections()
-        try:
-            self._measure(device, marker)
-        except DeviceError as exc:  # the campaign retries a retryable error: the retry must work
-            assert exc.retryable, f"a dropped link gave {type(exc).__name__}, which the campaign never retries"
-            self._measure(device, marker)
+        self._after_reset(emulator, lambda: self._measure(device, marker))
+
+
+class RobotConformance(_Conformance):
+    """The robot suite: subclass it like :class:`InstrumentConformance`.
+
+    It checks: the plugin protocols; ``NotConnected`` before ``connect()``; the joints read are the
+    world's encoders; a move within the limits gets there and settles; a target outside the limits
+    is ``LimitViolation`` and the world's robot never moves; a silent controller is
+    ``DeviceTimeout``, corrupted answers never give a value; the driver reads again after faults and
+    after the link dropped.
+    """
+
+    joint_tolerance: ClassVar[float] = 1e-4
+    """Radians a joint reading may differ from the world's encoder (the protocol's resolution)."""
+    settle_timeout: ClassVar[float] = 10.0
+
+    def _target(self, world: World, scale: float = 0.25) -> np.ndarray:
+        chain = world.nominal
+        mid, half = (chain.lower + chain.upper) / 2, (chain.upper - chain.lower) / 2
+        return np.asarray(mid + scale * half * np.random.default_rng(self.seed).uniform(-1, 1, chain.dof))
+
+    def test_plugin_protocols(self, emulator: Any, device: Any) -> None:
+        assert isinstance(emulator, Emulator), "the emulator lacks name / start() / stop()"
+        assert isinstance(device, RobotDriver), "the driver lacks a verb or attribute of calsvc.plugins.RobotDriver"
+
+    def test_a_verb_before_connect_is_not_connected(self, emulator: Any) -> None:
+        with pytest.raises(NotConnected):
+            self._build().read_joints()
+
+    def test_reads_the_joints_the_world_has(self, world: World, emulator: Any, device: Any) -> None:
+        world.move_joints(self._target(world))
+        time.sleep(world.time_to_settle())
+        q = np.asarray(device.read_joints(), dtype=float)
+        assert q.shape == (world.nominal.dof,), f"read_joints gave {q.shape}, the robot has {world.nominal.dof} joints"
+        assert np.allclose(q, world.encoder_joints(), atol=self.joint_tolerance), (q, world.encoder_joints())
+
+    def test_moves_to_a_target_within_the_limits(self, world: World, emulator: Any, device: Any) -> None:
+        target = self._target(world)
+        device.move_joints(target)
+        device.wait_settled(self.settle_timeout)
+        assert not world.moving()
+        assert np.allclose(world.encoder_joints(), target, atol=self.joint_tolerance), (world.encoder_joints(), target)
+        assert device.status().state == "idle"
+
+    def test_a_target_outside_the_limits_is_never_sent(self, world: World, emulator: Any, device: Any) -> None:
+        before = world.encoder_joints()
+        bad = self._target(world)
+        bad[0] = world.nominal.upper[0] + 0.05
+        with pytest.raises(LimitViolation):
+            device.move_joints(bad)
+        with pytest.raises(LimitViolation):
+            device.move_joints(np.append(self._target(world), 0.0))  # one joint too many
+        assert not world.moving() and np.array_equal(world.encoder_joints(), before)
+
+    def test_a_silent_controller_is_a_timeout(self, emulator: Any, device: Any) -> None:
+        self._faults_then_recovers(emulator, "silent", True, device.read_joints, DeviceTimeout)
+
+    def test_corrupted_answers_never_give_a_value(self, emulator: Any, device: Any) -> None:
+        self._faults_then_recovers(emulator, "corrupt_rate", 1.0, device.read_joints, ProtocolError, DeviceTimeout)
+
+    def test_reads_again_after_the_link_dropped(self, emulator: Any, device: Any) -> None:
+        self._after_reset(emulator, device.read_joints)

@@ -1,5 +1,6 @@
-"""An example third-party calsvc plugin (see docs/plugin-authors.md)."""
+"""Example third-party calsvc plugins (see docs/plugin-authors.md)."""
 
+from calsvc_example_plugin.ascii_arm import AsciiArm, AsciiArmConfig, AsciiArmEmulator
 from calsvc_example_plugin.replay import ReplayConfig, ReplayInstrument
 
-__all__ = ["ReplayConfig", "ReplayInstrument"]
+__all__ = ["AsciiArm", "AsciiArmConfig", "AsciiArmEmulator", "ReplayConfig", "ReplayInstrument"]
