@@ -76,7 +76,7 @@ class _Conformance:
             dev.close()
 
     def _build(self) -> Any:
-        cls = self.driver_class
+        cls: Any = self.driver_class
         return cls(cls.Config.model_validate(self.driver_config(self.address)))
 
     def _knob(self, emulator: Any, name: str) -> None:
@@ -133,7 +133,8 @@ class InstrumentConformance(_Conformance):
     def _measure(self, device: Any, marker: str) -> Measurement:
         got = [m for m in device.measure([marker]) if m.marker == marker]
         assert len(got) == 1, f"measure([{marker!r}]) returned {got}"
-        return got[0]
+        measurement: Measurement = got[0]
+        return measurement
 
     # --- the suite ----------------------------------------------------------------------------
     def test_plugin_protocols(self, emulator: Any, device: Any) -> None:

@@ -182,8 +182,8 @@ class Connections:
         return self.scripts[self.opened - 1]
 
     def consumed(self) -> bool:
-        """Every scripted byte written and every answer read."""
-        return not (self._expect or self.exchanges or self.readable)
+        """Every scripted connection opened and all of each used."""
+        return self.opened == len(self.scripts) and all(script.consumed() for script in self.scripts)
 
     def check_consumed(self) -> None:
         if self.opened < len(self.scripts):

@@ -11,7 +11,7 @@ import contextlib
 import select
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Generic, Protocol, TypeVar
 
 from calsvc_protocols.errors import ProtocolError as CodecError
@@ -90,7 +90,7 @@ class TcpTransport:
 class Decoder(Protocol[T_co]):
     """A sans-I/O decoder: bytes in any chunking in, complete messages out; CodecError on bad bytes."""
 
-    def feed(self, data: bytes) -> list[T_co]: ...
+    def feed(self, data: bytes) -> Sequence[T_co]: ...
 
 
 class LineDecoder:
