@@ -144,3 +144,27 @@ def test_a_world_an_emulator_refuses_faults_the_cell_with_the_reason(tmp_path: P
     finally:
         runtime.close()
         worlds.remove("small")
+
+
+def test_the_daemon_says_a_cell_is_out_of_service_and_why(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import logging
+    import socket
+
+    from calsvc.daemon import Daemon
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    cell = {"robot": {"driver": "sim"}, "instruments": [{"driver": "romer", "port": "${emulator:romer}"}],
+            "model": {"robot": "irb120"}, "sim": {"preset": "irb120", "emulators": {"romer": {}}}}
+    cfg = parse_config({"service": {"state_dir": str(tmp_path), "zenoh": {"listen": [endpoint]}},
+                        "cells": {"small": cell}}, "cell.toml")
+    with caplog.at_level(logging.INFO, logger="calsvc"):
+        daemon = Daemon(cfg).start()
+        try:
+            assert "small: fault (simulation: ValueError: the world has no instrument 'romer'" in daemon.status_line()
+        finally:
+            daemon.stop()
+            worlds.remove("small")
+    assert any(r.levelno == logging.ERROR and "cell small is out of service: simulation: ValueError: the world has "
+               "no instrument 'romer' (it has at960)" in r.getMessage() for r in caplog.records), caplog.text
