@@ -16,11 +16,15 @@ import numpy as np
 from calsvc.bus.messages import CampaignInfo, CampaignStart, DeviceState, ErrorCode, Stats
 from calsvc.campaign import verify
 from calsvc.campaign.engine import Devices, Emit, Runner
-from calsvc.campaign.journal import CampaignRow, Journal, JournalWriteError
+from calsvc.campaign.journal import ACTIVE, CampaignRow, Journal, JournalWriteError
 from calsvc.campaign.plans import CartesianPlan, FilePlan, Iso9283Plan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model
+from calsvc.core.calibrated import CalibratedModel
 from calsvc.core.chain import SerialChain
+from calsvc.io.modelfile import FILENAME as MODEL_FILE
+from calsvc.io.modelfile import read_model_file
+from calsvc.io.observations import InputError
 from calsvc.plugins import Registry
 
 log = logging.getLogger("calsvc.cell")
@@ -47,6 +51,8 @@ class Calibration:
     base: np.ndarray
     markers: dict[str, np.ndarray]
     report: dict[str, Any]
+    model: CalibratedModel | None = None
+    """Every identified term (model.json): compliance and cyclic joint errors for compensation."""
 
 
 class CellRuntime:
@@ -132,6 +138,9 @@ class CellRuntime:
                 raise CellError("unavailable", self.error)
             return
         with devices.lock:
+            if self.config.sim is not None:  # an in-process emulator that stopped is started again
+                for emu_name, emulator in zip(self.config.sim.emulators, self.emulators, strict=False):
+                    self._addresses[emu_name] = emulator.start()
             for device in (devices.robot, *devices.instruments.values()):
                 try:
                     device.close()
@@ -274,7 +283,7 @@ class CellRuntime:
         with self.lock:
             if self.devices is None and not self.connect():
                 raise CellError("unavailable", f"cell {self.name} has no working devices: {self.error}")
-            if self.runner is not None and self.runner.alive:
+            if self.runner is not None and self.runner.alive and self.runner.status in ACTIVE:
                 raise CellError("conflict", f"campaign {self.runner.campaign} is {self.runner.status}; "
                                 "abort it or wait for it to finish")
             assert self.devices is not None
@@ -353,13 +362,18 @@ class CellRuntime:
 
     def info(self, row: CampaignRow) -> CampaignInfo:
         counts = self.journal.counts(row.id)
+        status, reason = row.status, row.reason
+        runner = self.runner
+        if runner is not None and runner.campaign == row.id and runner.alive:
+            status, reason = runner.status, runner.reason  # what the runner holds (a journal it cannot write)
         stats = None
         if row.summary and "statistics" in row.summary:
             stats = {s: {ph: Stats(**v) for ph, v in phases.items()} for s, phases in row.summary["statistics"].items()}
         return CampaignInfo(
-            id=row.id, cell=row.cell, name=str(row.request.get("name", "")), status=row.status,  # type: ignore[arg-type]
-            reason=row.reason, created=row.created, updated=row.updated, total=sum(counts.values()),
+            id=row.id, cell=row.cell, name=str(row.request.get("name", "")), status=status,  # type: ignore[arg-type]
+            reason=reason, created=row.created, updated=row.updated, total=sum(counts.values()),
             measured=counts.get("measured", 0), skipped=counts.get("skipped", 0), pending=counts.get("pending", 0),
+            skip_reasons=self.journal.skip_reasons(row.id) if counts.get("skipped") else {},
             result_dir=row.result_dir, statistics=stats)
 
     # --- the calibrated model -------------------------------------------------------------------
@@ -383,8 +397,14 @@ class CellRuntime:
             return se3.transform(se3.quat_to_matrix(np.array(d["quaternion"])), np.array(d["xyz"]))
 
         markers = {m: pose(v) for m, v in report["markers"].items()}
+        model = None
+        if (out / MODEL_FILE).exists():
+            try:
+                model = read_model_file(out)
+            except InputError as exc:
+                log.warning("cell %s: compensating with the geometry only: %s", self.name, exc)
         self.calibration = Calibration(row.id, out, chain, pose(report["base_in_measurement"]),
-                                       {m: t[:3, 3] for m, t in markers.items()}, report)
+                                       {m: t[:3, 3] for m, t in markers.items()}, report, model)
 
 
 def _ik_poses(spec: Any) -> int:

@@ -41,6 +41,13 @@ def option_value(raw: str) -> Any:
     return {"true": True, "false": False}.get(raw.lower(), raw)
 
 
+def _port_hint(name: str, options: dict[str, Any]) -> str:
+    port = options.get("port")
+    where = f" (port {port})" if port is not None else ""
+    return f"{where}; choose another with --option {name}.port=N" if name in ("kuka", "leica", "ur", "optitrack") \
+        else ""
+
+
 def default_cell(classes: dict[str, Any]) -> str:
     """The preset the emulators declare (``default_cell``); UsageError when they disagree."""
     declared = {name: getattr(cls, "default_cell", None) or FALLBACK_CELL for name, cls in classes.items()}
@@ -83,8 +90,9 @@ def run(args: argparse.Namespace) -> int:
             try:
                 with busy(f"starting the {name} emulator"):
                     address = emulator.start()
-            except OSError as exc:
-                print(f"calsvc emulate: cannot start the {name} emulator: {exc.strerror or exc}", file=sys.stderr)
+            except OSError as exc:  # the port is taken, no pty left, ...
+                print(f"calsvc emulate: error: cannot start the {name} emulator: {exc.strerror or exc}"
+                      f"{_port_hint(name, options[name])}", file=sys.stderr)
                 return 1
             running.append(emulator)
             print(f"{name}: {address}", flush=True)

@@ -32,7 +32,7 @@ from calsvc.core.chain import SerialChain
 from calsvc.core.compliance import CompliantErrorModel
 from calsvc.core.cyclic import CyclicErrorModel
 from calsvc.core.errormodel import ErrorModel
-from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate
+from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate, initial_base
 from calsvc.core.levels import DESCRIPTIONS, GEOMETRIC_LEVELS, LEVELS
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
@@ -258,6 +258,8 @@ def select_model(
         raise ValueError(f"unknown model levels {unknown}; levels: {', '.join(LEVELS)}")
     ordered = [lv for lv in LEVELS if lv in levels]
     obs = observations
+    if base0 is None:  # one registration for every level
+        base0 = initial_base(chain, obs, dict(marker0 or {}))
     fold = pose_folds(obs.pose, folds, seed)
     k = len(np.unique(fold))
     fits: dict[str, CalibrationResult] = {}
@@ -321,3 +323,27 @@ def selection_warnings(selection: Selection, obs: Observations, validation: Obse
             out.append(f"validation RMS after calibration ({st['after'].rms * 1e3:.3f} mm) is worse than before "
                        f"({st['before'].rms * 1e3:.3f} mm): the model does not generalise to the validation poses")
     return out
+
+
+def identify(
+    level: str,
+    chain: SerialChain,
+    observations: Observations,
+    validation: Observations | None = None,
+    marker0: Mapping[str, Array] | None = None,
+    options: IdentifyOptions | None = None,
+    torques: Callable[[Array], Array] | None = None,
+    folds: int = 5,
+    base0: Array | None = None,
+) -> tuple[CalibrationResult, Selection | None]:
+    """One level's calibration, or (``level='auto'``) the level chosen by :func:`select_model`.
+
+    With ``auto`` the selection's warnings are added to the result's.
+    """
+    if level == "auto":
+        selection = select_model(chain, observations, validation, marker0, base0=base0, options=options,
+                                 torques=torques, folds=folds)
+        result = selection.result
+        result.warnings.extend(w for w in selection.warnings if w not in result.warnings)
+        return result, selection
+    return fit_level(level, chain, observations, validation, marker0, base0, options=options, torques=torques), None
