@@ -13,6 +13,7 @@ import csv
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -73,10 +74,11 @@ def parse_vector(text: str, n: int, option: str) -> np.ndarray:
     return np.array(values)
 
 
-def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str, ...] = ()) -> tuple[
-        list[str], dict[str, Any]]:
-    """Header and columns of a CSV: numeric columns as float arrays (finite), text columns as lists of
-    stripped strings. Blank lines are skipped; every problem names the file, line and column."""
+def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str, ...] = (),
+                       numeric: Callable[[str], bool] | None = None) -> tuple[list[str], dict[str, Any]]:
+    """Header and columns of a CSV: numeric columns as float arrays (finite), text columns (and, given
+    ``numeric``, every column it rejects) as lists of stripped strings. Blank lines are skipped;
+    every problem names the file, line and column."""
     try:
         lines = path.read_text().splitlines()
     except OSError as exc:
@@ -104,7 +106,7 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
     columns: dict[str, Any] = {}
     for k, col in enumerate(head):
         cells = [row[k].strip() for row in body]
-        if col in text_columns:
+        if col in text_columns or (numeric is not None and not numeric(col)):
             columns[col] = cells
             continue
         try:
@@ -232,9 +234,13 @@ def run_compensate(args: argparse.Namespace) -> int:
         controller_tcp = se3.transform(model.tool[:3, :3], parse_vector(args.controller_tcp, 3, "--controller-tcp"))
         model = CompensationModel(model.calibrated, model.nominal, model.tool, controller_tcp, model.base_in_measurement)
     chain = model.calibrated
-    head, cols = read_numeric_table(args.targets, ["x", "y", "z"], text_columns=("id",))
-    count = len(cols["x"])
     quat_cols = ["qx", "qy", "qz", "qw"]
+
+    def is_numeric(col: str) -> bool:
+        return col in ("x", "y", "z", *quat_cols, *chain.joint_names) or (col[:1] == "q" and col[1:].isdigit())
+
+    head, cols = read_numeric_table(args.targets, ["x", "y", "z"], text_columns=("id",), numeric=is_numeric)
+    count = len(cols["x"])
     full = all(c in head for c in quat_cols)
     if any(c in head for c in quat_cols) and not full:
         raise InputError(f"{args.targets}:1: orientations need all of qx,qy,qz,qw")

@@ -346,11 +346,14 @@ def solve_multistart(
     upper: Array,
     own: Array | None = None,
     sample: int = 256,
+    pairs: int = 20_000,
     **options: float,
 ) -> BatchIKResult:
-    """:func:`solve_batch` from each target's ``own`` seed (P, N) if given, then from each of the
-    shared ``seeds`` (S, N) in turn for the targets not yet converged, then from the solution of
-    the nearest converged target (twice); the best answer per target is kept (lowest error).
+    """:func:`solve_batch` from each target's ``own`` seed (P, N) if given (else the first shared
+    seed), then, for the targets not yet converged, from the other shared ``seeds`` (S, N), several
+    at once as (target, seed) pairs (at most ``pairs`` rows per batch), then from the solution of
+    the nearest converged target (twice). Per target the first converged answer is kept, else the
+    one with the lowest error.
 
     Without ``own`` and with more than ``2 * sample`` targets, a sample of them is solved first and
     every target starts from its nearest solved sample target's joints."""
@@ -362,48 +365,59 @@ def solve_multistart(
         # each target from the solution of its nearest solved sample target (a few iterations
         # instead of a long walk from a distant start, and neighbours share a configuration).
         picked = np.unique(np.linspace(0, n_t - 1, sample).astype(int))
-        first = solve_multistart(kinematics, t[picked], shared, lower, upper, None, sample,
+        first = solve_multistart(kinematics, t[picked], shared, lower, upper, None, sample, pairs,
                                  **options)
         if first.converged.any():
             pool = picked[first.converged]
             near = np.searchsorted(picked, _nearest(_points(t), pool, np.arange(n_t)))
-            res = solve_multistart(kinematics, t, shared, lower, upper, own=first.q[near], sample=sample,
+            res = solve_multistart(kinematics, t, shared, lower, upper, first.q[near], sample, pairs,
                                    **options)
             # Report the start configuration the answer descends from: the sample's, or a shared one.
             origin = np.where(res.seed_index == 0, first.seed_index[near], res.seed_index - 1)
             return replace(res, seed_index=origin)
-    starts: list[Array] = ([] if own is None else [np.asarray(own, dtype=float)])
-    starts += [np.broadcast_to(s, (n_t, shared.shape[1])) for s in shared]
-    best: BatchIKResult | None = None
-    todo = np.arange(n_t)
-    for k, start in enumerate([*starts, None, None]):
-        if todo.size == 0:
-            break
-        if start is None:
-            if best is None or not best.converged.any():
-                break
-            start = best.q[_nearest(_points(t), np.flatnonzero(best.converged), todo)]
-            sub = start
-        else:
-            sub = start[todo]
-        res = solve_batch(kinematics, t[todo], sub, lower, upper, **options)  # type: ignore[arg-type]
-        if best is None:
-            best = replace(res, seed_index=np.full(n_t, k))
-            todo = np.flatnonzero(~best.converged)
-            continue
-        better = res.converged | (res.position_error + res.rotation_error
-                                  < best.position_error[todo] + best.rotation_error[todo])
-        better &= ~best.converged[todo]
-        idx = todo[better]
-        best = BatchIKResult(
-            _put(best.q, idx, res.q[better]), _put(best.position_error, idx, res.position_error[better]),
-            _put(best.rotation_error, idx, res.rotation_error[better]),
-            _put(best.iterations, idx, res.iterations[better]), _put(best.converged, idx, res.converged[better]),
-            _put(best.seed_index, idx, np.full(idx.size, k)),
-        )
+    first_start = np.asarray(own, dtype=float) if own is not None else np.broadcast_to(shared[0], (n_t, shared.shape[1]))
+    rest = shared if own is not None else shared[1:]
+    offset = 1 if own is not None else 0  # seed_index of rest[k] is k + 1
+    res = solve_batch(kinematics, t, first_start, lower, upper, **options)  # type: ignore[arg-type]
+    best = replace(res, seed_index=np.zeros(n_t, dtype=int))
+    todo = np.flatnonzero(~best.converged)
+    # The other shared starts, several at once for the targets left: (target, start) pairs in one
+    # batch, at most ``pairs`` rows, keeping per target the first start that converges (or the best).
+    k = 0
+    while todo.size and k < len(rest):
+        group = max(1, min(len(rest) - k, pairs // max(todo.size, 1)))
+        starts = rest[k:k + group]
+        rep_t = np.repeat(todo, group)
+        sub = solve_batch(kinematics, t[rep_t], np.tile(starts, (todo.size, 1)), lower, upper,
+                          **options)  # type: ignore[arg-type]
+        score = np.where(sub.converged, 0.0, 1.0 + sub.position_error + sub.rotation_error).reshape(todo.size, group)
+        pick = np.argmin(score, axis=1)  # the first converged start (argmin takes the first of ties), else the best
+        rows = np.arange(todo.size) * group + pick
+        best = _merge(best, todo, sub, rows, k + offset + pick)
         todo = np.flatnonzero(~best.converged)
-    assert best is not None
+        k += group
+    # Then from the solution of the nearest solved target (twice: the solved set grows).
+    for stage in range(2):
+        if todo.size == 0 or not best.converged.any():
+            break
+        start = best.q[_nearest(_points(t), np.flatnonzero(best.converged), todo)]
+        sub = solve_batch(kinematics, t[todo], start, lower, upper, **options)  # type: ignore[arg-type]
+        best = _merge(best, todo, sub, np.arange(todo.size), np.full(todo.size, len(rest) + offset + stage))
+        todo = np.flatnonzero(~best.converged)
     return best
+
+
+def _merge(best: BatchIKResult, todo: np.ndarray, sub: BatchIKResult, rows: np.ndarray, index: np.ndarray
+           ) -> BatchIKResult:
+    """``best`` with targets ``todo`` replaced by ``sub``'s ``rows`` where those are better."""
+    better = sub.converged[rows] | (sub.position_error[rows] + sub.rotation_error[rows]
+                                    < best.position_error[todo] + best.rotation_error[todo])
+    idx, rows, index = todo[better], rows[better], index[better]
+    return BatchIKResult(
+        _put(best.q, idx, sub.q[rows]), _put(best.position_error, idx, sub.position_error[rows]),
+        _put(best.rotation_error, idx, sub.rotation_error[rows]), _put(best.iterations, idx, sub.iterations[rows]),
+        _put(best.converged, idx, sub.converged[rows]), _put(best.seed_index, idx, index),
+    )
 
 
 def spread_seeds(lower: Array, upper: Array, count: int = 24) -> Array:
