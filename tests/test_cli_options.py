@@ -182,3 +182,22 @@ def test_robots_json(capsys: pytest.CaptureFixture[str]) -> None:
     chain = robots.load("panda")
     assert by_name["panda"]["axes"] == 7
     assert [j["lower"] for j in by_name["panda"]["joints"]] == list(chain.lower)
+
+
+def test_pose_file_plan_in_degrees_is_refused_naming_every_joint(tmp_path: Path) -> None:
+    from calsvc.campaign.plans import FilePlan, PlanError, expand
+    from calsvc.campaign.safety import Safety
+    from tests.test_campaign import cell_config
+
+    chain = robots.load("irb2000")
+    safety = Safety.for_cell(chain, cell_config())
+    path = tmp_path / "poses.csv"
+    header = ",".join(reversed(chain.joint_names))  # by name, in any order
+    path.write_text(header + "\n0,20,30,0,40,-90\n0,10,10,0,5,45\n")
+    with pytest.raises(PlanError) as exc:
+        list(expand(FilePlan(path=str(path)), safety, "calibration"))
+    message = str(exc.value)
+    assert "look like degrees" in message and chain.joint_names[0] in message and chain.joint_names[1] in message
+    path.write_text(header + "\n0,0.2,0.3,0,0.4,-0.9\n")
+    (pose,) = list(expand(FilePlan(path=str(path)), safety, "calibration"))
+    assert np.allclose(pose.q, [-0.9, 0.4, 0, 0.3, 0.2, 0])

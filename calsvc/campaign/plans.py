@@ -23,6 +23,7 @@ from calsvc.core import se3
 from calsvc.core.ik import solve_many, solve_pose
 from calsvc.core.iso9283 import cube_corners, standard_poses
 from calsvc.errors import LimitViolation
+from calsvc.io.units import joint_unit_problems
 
 PoseSet = Literal["calibration", "validation", "verification", "verification-nominal"]
 
@@ -334,7 +335,10 @@ def _from_file(path: Path, safety: Safety, default_set: PoseSet) -> Iterator[Pla
         raise PlanError(f"{path}: not a text (UTF-8) CSV of joint targets") from None
     if not rows:
         raise PlanError(f"{path}: no poses (a header q1..qN and one row per pose are needed)")
-    cols = [f"q{i + 1}" for i in range(safety.chain.dof)]
+    chain = safety.chain
+    names = [n for n in chain.joint_names if n in rows[0]]
+    cols = names if len(names) == chain.dof else [f"q{i + 1}" for i in range(chain.dof)]
+    parsed = []
     for lineno, row in enumerate(rows, start=2):
         try:
             q = np.array([float(row[c]) for c in cols])
@@ -343,7 +347,15 @@ def _from_file(path: Path, safety: Safety, default_set: PoseSet) -> Iterator[Pla
         pose_set = (row.get("set") or default_set).strip()
         if pose_set not in ("calibration", "validation"):
             raise PlanError(f"{path}:{lineno}: set must be calibration or validation, not {pose_set!r}")
-        yield PlannedPose(pose_set, (row.get("region") or "file").strip(), tuple(float(v) for v in q),  # type: ignore[arg-type]
+        parsed.append((pose_set, (row.get("region") or "file").strip(), q))
+    # Every unit problem at once (a file in degrees, a prismatic axis in mm), before any pose is planned.
+    problems = joint_unit_problems(np.array([q for _, _, q in parsed]), cols,
+                                   [j.kind == "prismatic" for j in chain.joints], list(safety.lower),
+                                   list(safety.upper))
+    if problems:
+        raise PlanError(f"{path}: " + "; ".join(problems) + ": a pose file holds radians (metres for prismatic joints)")
+    for pose_set, region, q in parsed:
+        yield PlannedPose(pose_set, region, tuple(float(v) for v in q),  # type: ignore[arg-type]
                           _violation(safety, q))
 
 
