@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from calsvc.plugins import PluginLoadError, Registry, registry
 
@@ -190,6 +190,16 @@ class CellConfig(_Model):
     auto_resume: bool = Field(
         default=False, description="resume this cell's unfinished campaign by itself when the daemon starts "
         "(after a restart or a reboot); default: it waits, paused, for `calsvc campaign resume`")
+
+    @field_validator("markers")
+    @classmethod
+    def _markers_in_metres(cls, markers: dict[str, tuple[float, float, float]]) -> dict[str, tuple[float, float, float]]:
+        # A marker 3 m from the flange is not a marker: such offsets are millimetres (all named at once).
+        bad = [f"{name} ({', '.join(f'{v:g}' for v in xyz)})" for name, xyz in markers.items()
+               if max(abs(v) for v in xyz) > 3.0]
+        if bad:
+            raise ValueError(f"offsets {'; '.join(bad)} look like millimetres: marker offsets are metres")
+        return markers
 
 
 class Config(_Model):

@@ -201,3 +201,15 @@ def test_pose_file_plan_in_degrees_is_refused_naming_every_joint(tmp_path: Path)
     path.write_text(header + "\n0,0.2,0.3,0,0.4,-0.9\n")
     (pose,) = list(expand(FilePlan(path=str(path)), safety, "calibration"))
     assert np.allclose(pose.q, [-0.9, 0.4, 0, 0.3, 0.2, 0])
+
+
+def test_cell_config_marker_offsets_in_millimetres_are_named() -> None:
+    from calsvc.config import ConfigError, parse_config
+
+    cell = {"robot": {"driver": "sim"}, "instruments": [{"driver": "sim"}], "model": {"robot": "irb2000"},
+            "markers": {"smr1": [30.0, -20.0, 80.0], "smr2": [0.0, 0.0, 120.0], "tcp": [0.0, 0.0, 0.1]}}
+    with pytest.raises(ConfigError) as exc:
+        parse_config({"cells": {"a": cell}}, "calsvc.toml")
+    message = str(exc.value)
+    assert "\n" not in message and "cells.a.markers" in message and "look like millimetres" in message
+    assert "smr1 (30, -20, 80)" in message and "smr2 (0, 0, 120)" in message and "tcp" not in message
