@@ -213,3 +213,20 @@ def test_cell_config_marker_offsets_in_millimetres_are_named() -> None:
     message = str(exc.value)
     assert "\n" not in message and "cells.a.markers" in message and "look like millimetres" in message
     assert "smr1 (30, -20, 80)" in message and "smr2 (0, 0, 120)" in message and "tcp" not in message
+
+
+def test_an_early_stop_that_meets_the_tolerance_is_not_a_failure(data: tuple[Path, Truth]) -> None:
+    from calsvc.core.identify import IdentifyOptions, calibrate
+
+    d, truth = data
+    cal = read_csv(d / "cal.csv", chain=truth.nominal)
+    marker = {"smr": np.array([0.03, -0.02, 0.08])}
+    full = calibrate(truth.nominal, cal, marker0=marker)
+    assert full.iterations >= 3 and not any("stopped early" in w for w in full.warnings)
+    std = np.array([p.std for p in full.parameters])
+    kept = full.identifiability.kept
+    short = calibrate(truth.nominal, cal, marker0=marker, options=IdentifyOptions(max_iterations=full.iterations - 1))
+    assert not any("stopped early" in w for w in short.warnings)
+    assert np.all(np.abs(short.x[kept] - full.x[kept]) < 0.05 * std)
+    one = calibrate(truth.nominal, cal, marker0=marker, options=IdentifyOptions(max_iterations=1))
+    assert any("stopped early: iteration limit reached" in w for w in one.warnings)

@@ -256,6 +256,15 @@ def _levenberg_marquardt(problem: _Problem, z: Array, max_iterations: int) -> Fi
                 return Fit(problem.full(z), iteration, 0.5 * cost, True, "no further decrease")
             lam *= nu
             nu *= 2.0
+    # At the limit: a fit whose remaining Gauss-Newton step would lower chi-square by less than
+    # 1e-3 (the parameters would move by a few hundredths of their standard errors) has converged.
+    scale = np.linalg.norm(jac, axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    js = jac / scale
+    g = js.T @ r
+    remaining = float(-g @ np.linalg.lstsq(js.T @ js, -g, rcond=None)[0])
+    if remaining <= max(1e-3, 1e-9 * cost):
+        return Fit(problem.full(z), max_iterations, 0.5 * cost, True, "converged (within tolerance at the limit)")
     return Fit(problem.full(z), max_iterations, 0.5 * cost, False, "iteration limit reached")
 
 
