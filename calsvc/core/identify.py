@@ -29,6 +29,7 @@ from calsvc.core.identifiability import Identifiability, analyse
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
 from calsvc.core.stats import ErrorStats, error_stats, position_errors, robust_sigma
+from calsvc.core.threads import single_blas_thread
 
 
 class InsufficientData(ValueError):
@@ -325,6 +326,7 @@ def _structural_rank(model: ErrorModel, candidates: list[int], tol: float, at: A
     return analyse(jac, model.names, tol, candidates).rank
 
 
+@single_blas_thread
 def calibrate(
     chain: SerialChain,
     observations: Observations,
