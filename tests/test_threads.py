@@ -9,7 +9,6 @@ import pytest
 from threadpoolctl import threadpool_info
 
 from calsvc import robots
-
 from calsvc.core.identify import calibrate
 from calsvc.core.threads import single_blas_thread
 from tests.simdata import Truth
