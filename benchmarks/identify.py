@@ -2,27 +2,43 @@
 
 For each robot and pose count: a true robot (nominal + random 6-dof joint placement errors and
 joint offsets), an unknown instrument->base transform, one position marker at an unknown offset,
-sigma = 20 um per axis. Columns:
+sigma = 20 um per axis. calsvc and FIGAROH are timed the same way: both from the same observation
+CSV on disk (reading it is part of the solve), both warm (one untimed run first), best of a few
+runs; memory is the traced peak (tracemalloc: numpy arrays and Python objects, not pinocchio's
+C++ internals) of one more run of each.
+Columns:
 
-- seconds: wall time of ``calibrate`` (base registration, identifiability, before and after fits);
+- seconds: calsvc ``read_csv`` + ``calibrate`` (base registration, identifiability, before and
+  after fits, statistics);
 - held-out RMS: position error of the calibrated model on 1000 fresh poses against the truth;
 - floor: the same for a fit with the generating model's own (full, redundant) parameterisation,
   solved by Gauss-Newton with a pseudo-inverse from the truth: the best any calibrator can do;
 - ratio: held-out / floor;
-- FIGAROH: seconds and held-out RMS of FIGAROH 1.0.2 on the same data, when it is installed
-  (``pip install -e .[bench]``), see benchmarks/peers/figaroh_peer.py.
+- peak MB: traced peak memory of one calsvc solve;
+- FIGAROH: seconds (its set-up from its CSV/YAML, QR and LM), held-out RMS, F/floor and peak MB of
+  FIGAROH 1.0.2 on the same data, peak MB measured the same way (``pip install -e .[bench]``,
+  benchmarks/peers/figaroh_peer.py);
+  speed-up = FIGAROH seconds / calsvc seconds.
 
-Run: ``python benchmarks/identify.py [--quick]``.
+Then: ``calsvc identify`` as a whole process (start-up, reading, default options including the
+model selection, writing the result directory) on 1000 poses; the BLAS-thread effect; the large
+rows (10,000 poses; 100,000 with ``--large``); and ``compensate`` on 10,000 targets in process
+(whole-process figures: benchmarks/compensate.py).
+
+Run: ``python benchmarks/identify.py [--quick] [--large] [--no-figaroh]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
+import tempfile
 import time
 import tracemalloc
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,8 +46,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from calsvc import robots  # noqa: E402
 from calsvc.core.errormodel import ErrorModel  # noqa: E402
-from calsvc.core.identify import CalibrationResult, IdentifyOptions, calibrate  # noqa: E402
+from calsvc.core.identify import IdentifyOptions, calibrate  # noqa: E402
 from calsvc.core.observations import Observations  # noqa: E402
+from calsvc.io.observations import read_csv, write_csv  # noqa: E402
 from tests.simdata import Truth  # noqa: E402
 
 SIGMA = 20e-6
@@ -59,14 +76,14 @@ def held_out(result_predict: np.ndarray, truth: Truth, fresh: Observations) -> f
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
 
 
-def _timed(fn: Callable[[], CalibrationResult], repeats: int = 3) -> tuple[float, CalibrationResult]:
-    """Best of a few runs (the machine may be shared); memory is traced in a separate run."""
+def _timed(fn: Callable[[], Any], repeats: int = 3) -> tuple[float, Any]:
+    """Best of a few warm runs (the machine may be shared)."""
+    fn()  # warm-up: imports, caches, page cache of the file
     best, result = float("inf"), None
     for _ in range(repeats):
         t0 = time.perf_counter()
         result = fn()
         best = min(best, time.perf_counter() - t0)
-    assert result is not None
     return best, result
 
 
@@ -78,32 +95,105 @@ def _peak_memory(fn: Callable[[], object]) -> int:
     return peak
 
 
-def run_case(name: str, n: int, peer: object | None) -> dict[str, float | str | int]:
+def run_case(name: str, n: int, peer: Any, d: Path, repeats: int) -> dict[str, float | str | int]:
     chain = robots.load(name)
     truth = Truth(chain, seed=n, markers={"smr": MARKER})
     cal = truth.observe(n, sigma=SIGMA)
     fresh = truth.observe(1000, seed=10_000 + n)
+    path = d / f"{name}-{n}.csv"
+    write_csv(path, cal)
     options = IdentifyOptions(default_sigma=SIGMA)
-    calibrate(chain, cal, options=options)  # warm-up (imports, caches)
-    seconds, res = _timed(lambda: calibrate(chain, cal, options=options))
-    peak = _peak_memory(lambda: calibrate(chain, cal, options=options))
-    ours = held_out(res.predict(fresh), truth, fresh)
+
+    def ours() -> Any:
+        return calibrate(chain, read_csv(path, chain=chain), options=options)
+
+    seconds, res = _timed(ours, repeats)
+    peak = _peak_memory(ours) / 2**20
+    heldout = held_out(res.predict(fresh), truth, fresh)
     floor = floor_fit(truth, cal, fresh)
     row: dict[str, float | str | int] = {
-        "robot": name, "poses": n, "seconds": seconds, "heldout_um": ours * 1e6, "floor_um": floor * 1e6,
-        "ratio": ours / floor, "params": res.identifiability.rank, "peak_mb": peak / 2**20,
+        "robot": name, "poses": n, "seconds": seconds, "heldout_um": heldout * 1e6, "floor_um": floor * 1e6,
+        "ratio": heldout / floor, "params": res.identifiability.rank, "peak_mb": peak,
         "before_um": held_out(res.predict_before(fresh), truth, fresh) * 1e6,
     }
     if peer is not None:
-        fig = peer.fit(chain, cal, fresh, truth)  # type: ignore[attr-defined]
-        row |= {"figaroh_s": fig["seconds"], "figaroh_um": fig["heldout"] * 1e6,
-                "figaroh_ratio": fig["heldout"] / floor, "speedup": fig["seconds"] / seconds}
+        prepared = peer.Prepared(chain, cal)
+        try:
+            fig_s, _ = _timed(prepared.solve, max(1, repeats - 1))
+            fig_peak = _peak_memory(prepared.solve) / 2**20
+            fig = prepared.heldout(fresh, truth)
+        finally:
+            prepared.close()
+        row |= {"figaroh_s": fig_s, "figaroh_um": fig * 1e6, "figaroh_ratio": fig / floor, "speedup": fig_s / seconds,
+                "figaroh_mb": fig_peak}
     return row
+
+
+def whole_process(d: Path, n: int) -> float:
+    """Seconds of `calsvc identify` (default options) on n irb2000 poses, as a fresh process."""
+    truth = Truth(robots.load("irb2000"), seed=n, markers={"smr": MARKER})
+    path = d / f"process-{n}.csv"
+    write_csv(path, truth.observe(n, sigma=SIGMA))
+    cmd = [sys.executable, "-m", "calsvc.cli.main", "identify", "--robot", "irb2000", "--observations", str(path),
+           "--sigma", str(SIGMA), "--out", str(d / f"process-{n}"), "--json"]
+    best = float("inf")
+    for _ in range(2):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def blas_effect(n: int) -> tuple[float, float]:
+    """calibrate seconds on n irb2000 poses with BLAS limited to one thread (as shipped) and unlimited."""
+    from threadpoolctl import threadpool_limits
+
+    chain = robots.load("irb2000")
+    truth = Truth(chain, seed=n, markers={"smr": MARKER})
+    cal = truth.observe(n, sigma=SIGMA)
+    limited, _ = _timed(lambda: calibrate(chain, cal), 3)
+    raw = calibrate.__wrapped__  # type: ignore[attr-defined]
+    with threadpool_limits(limits=None):
+        unlimited, _ = _timed(lambda: raw(chain, cal), 3)
+    return limited, unlimited
+
+
+def large(n: int) -> str:
+    chain = robots.load("irb2000")
+    truth = Truth(chain, seed=1, markers={"smr": MARKER})
+    cal = truth.observe(n, sigma=SIGMA)
+    options = IdentifyOptions(default_sigma=SIGMA)
+    t0 = time.perf_counter()
+    res = calibrate(chain, cal, options=options)
+    seconds = time.perf_counter() - t0
+    peak = _peak_memory(lambda: calibrate(chain, cal, options=options))
+    fresh = truth.observe(1000, seed=3)
+    return (f"{n:>7,} poses (irb2000): {seconds:7.2f} s, peak {peak / 2**20:6.0f} MB traced, "
+            f"held-out RMS {held_out(res.predict(fresh), truth, fresh) * 1e6:.2f} um")
+
+
+def compensate_row(n: int) -> str:
+    from calsvc.core import ik, se3
+    from calsvc.core.compensation import CompensationModel, corrected_joints
+
+    chain = robots.load("irb120")
+    tool = se3.transform(translation=MARKER)
+    lo, hi = chain.lower, chain.upper
+    q = lo + (0.05 + 0.9 * np.random.default_rng(4).random((n, chain.dof))) * (hi - lo)
+    targets = ik.chain_kinematics(chain, tool)(q)[0][:, :3, 3]
+    model = CompensationModel(calibrated=chain, nominal=chain, tool=tool)
+    out = []
+    for label, seeds in (("seeded", q + 0.05), ("unseeded", None)):
+        seconds, comp = _timed(lambda s=seeds: corrected_joints(model, targets, s), 1)
+        out.append(f"{label} {seconds:.2f} s, {comp.converged.mean() * 100:.2f} % converged, "
+                   f"max residual {comp.residual[comp.converged].max() * 1e6:.4f} um")
+    return f"compensate {n:,} position targets (irb120, in process): " + "; ".join(out)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="50 and 200 poses only")
+    ap.add_argument("--quick", action="store_true", help="50 and 200 poses, irb2000 only, fewer repeats")
+    ap.add_argument("--large", action="store_true", help="add the 100,000-pose row (about 1 GB, minutes)")
     ap.add_argument("--no-figaroh", action="store_true")
     args = ap.parse_args()
     peer = None
@@ -113,29 +203,35 @@ def main() -> int:
         except ImportError as exc:
             print(f"(FIGAROH not available: {exc}; install with pip install -e .[bench])")
     counts = [50, 200] if args.quick else [50, 200, 1000]
-    rows = [run_case(name, n, peer) for name in ("irb2000", "ur10e", "kr240_r2900") for n in counts]
-    head = f"{'robot':12s} {'poses':>6s} {'params':>6s} {'seconds':>8s} {'before um':>10s} {'held-out um':>11s} " \
-           f"{'floor um':>9s} {'ratio':>6s} {'peak MB':>8s}"
-    if peer is not None:
-        head += f" {'FIGAROH s':>9s} {'FIGAROH um':>10s} {'F/floor':>7s} {'speed-up':>8s}"
-    print(head)
-    for r in rows:
-        line = (f"{r['robot']:12s} {r['poses']:6d} {r['params']:6d} {r['seconds']:8.3f} {r['before_um']:10.1f} "
-                f"{r['heldout_um']:11.2f} {r['floor_um']:9.2f} {r['ratio']:6.3f} {r['peak_mb']:8.1f}")
-        if "figaroh_s" in r:
-            line += (f" {r['figaroh_s']:9.2f} {r['figaroh_um']:10.2f} {r['figaroh_ratio']:7.2f} "
-                     f"{r['speedup']:8.0f}x")
-        print(line)
-    # Scale: 10,000 poses.
-    chain = robots.load("irb2000")
-    truth = Truth(chain, seed=1, markers={"smr": MARKER})
-    cal = truth.observe(10_000, sigma=SIGMA)
-    options = IdentifyOptions(default_sigma=SIGMA)
-    seconds, res = _timed(lambda: calibrate(chain, cal, options=options), repeats=2)
-    peak = _peak_memory(lambda: calibrate(chain, cal, options=options))
-    fresh = truth.observe(1000, seed=3)
-    print(f"\n10,000 poses (irb2000): {seconds:.2f} s, peak {peak / 2**20:.0f} MB traced, "
-          f"held-out RMS {held_out(res.predict(fresh), truth, fresh) * 1e6:.2f} um")
+    names = ("irb2000",) if args.quick else ("irb2000", "ur10e", "kr240_r2900")
+    repeats = 2 if args.quick else 3
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        head = f"{'robot':12s} {'poses':>6s} {'params':>6s} {'seconds':>8s} {'before um':>10s} " \
+               f"{'held-out um':>11s} {'floor um':>9s} {'ratio':>6s} {'peak MB':>8s}"
+        if peer is not None:
+            head += f" {'FIGAROH s':>9s} {'FIGAROH um':>10s} {'F/floor':>7s} {'F MB':>6s} {'speed-up':>8s}"
+        print(head, flush=True)
+        for name in names:
+            for n in counts:
+                r = run_case(name, n, peer, d, repeats)
+                line = (f"{r['robot']:12s} {r['poses']:6d} {r['params']:6d} {r['seconds']:8.3f} "
+                        f"{r['before_um']:10.1f} {r['heldout_um']:11.2f} {r['floor_um']:9.2f} {r['ratio']:6.3f} "
+                        f"{r['peak_mb']:8.1f}")
+                if "figaroh_s" in r:
+                    line += (f" {r['figaroh_s']:9.2f} {r['figaroh_um']:10.2f} {r['figaroh_ratio']:7.2f} "
+                             f"{r['figaroh_mb']:6.1f} {r['speedup']:7.0f}x")
+                print(line, flush=True)
+        n_proc = 200 if args.quick else 1000
+        print(f"\ncalsvc identify as a whole process (default options), {n_proc} irb2000 poses: "
+              f"{whole_process(d, n_proc):.2f} s", flush=True)
+    limited, unlimited = blas_effect(100)
+    print(f"calibrate, 100 irb2000 poses: {limited:.3f} s with one BLAS thread (as shipped), "
+          f"{unlimited:.3f} s with threaded BLAS", flush=True)
+    print(large(10_000), flush=True)
+    if args.large:
+        print(large(100_000), flush=True)
+    print(compensate_row(10_000), flush=True)
     return 0
 
 

@@ -61,32 +61,54 @@ def _write_csv(path: Path, chain: SerialChain, obs: Observations) -> None:
     path.write_text("\n".join(rows) + "\n")
 
 
-def fit(chain: SerialChain, cal: Observations, fresh: Observations, truth: Any) -> dict[str, float]:
-    with tempfile.TemporaryDirectory() as tmp:
-        d = Path(tmp)
+class Prepared:
+    """FIGAROH's input files for one data set; :meth:`solve` is what is timed (its set-up from those
+    files, its identifiability, its LM), :meth:`heldout` scores the last solution."""
+
+    def __init__(self, chain: SerialChain, cal: Observations) -> None:
+        self._tmp = tempfile.TemporaryDirectory()
+        d = Path(self._tmp.name)
         urdf = d / "robot.urdf"
         urdf.write_text(chain_to_urdf(chain))
         csv = d / "calibration.csv"
         _write_csv(csv, chain, cal)
-        config = d / "config.yaml"
-        config.write_text(yaml.safe_dump(_config(chain, csv, cal.rows)))
-        robot = Robot(str(urdf), package_dirs=str(d))
+        self.config = d / "config.yaml"
+        self.config.write_text(yaml.safe_dump(_config(chain, csv, cal.rows)))
+        self.robot = Robot(str(urdf), package_dirs=str(d))
         logging.getLogger("figaroh").setLevel(logging.ERROR)
-        quiet = contextlib.redirect_stdout(io.StringIO())
-        t0 = time.perf_counter()
-        with quiet:
-            calib = _PositionCalibration(robot, str(config))
+        self.calib: Any = None
+
+    def solve(self) -> None:
+        with contextlib.redirect_stdout(io.StringIO()):
+            calib = _PositionCalibration(self.robot, str(self.config))
             # Unknown instrument->base transform and unknown marker offset, as in calsvc's fit.
             calib.calib_config["known_baseframe"] = False
             calib.calib_config["known_tipframe"] = False
             calib.initialize()
             calib.solve(enable_logging=False)  # FIGAROH as shipped: LM with its outlier loop
-        seconds = time.perf_counter() - t0
+        self.calib = calib
+
+    def heldout(self, fresh: Observations, truth: Any) -> float:
         n = fresh.rows
-        cfg = dict(calib.calib_config)
+        cfg = dict(self.calib.calib_config)
         cfg["NbSample"] = n
-        pee = calc_updated_fkm(calib.model, calib.data, calib.var_, fresh.q, cfg)
-    predicted = np.asarray(pee).reshape(3, n).T
-    err = predicted - truth.true_positions(fresh)
-    return {"seconds": seconds, "heldout": float(np.sqrt(np.mean(np.sum(err**2, axis=1)))),
-            "params": float(len(calib.calib_config["param_name"]))}
+        pee = calc_updated_fkm(self.calib.model, self.calib.data, self.calib.var_, fresh.q, cfg)
+        predicted = np.asarray(pee).reshape(3, n).T
+        err = predicted - truth.true_positions(fresh)
+        return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+    def close(self) -> None:
+        self._tmp.cleanup()
+
+
+def fit(chain: SerialChain, cal: Observations, fresh: Observations, truth: Any) -> dict[str, float]:
+    """One cold solve (kept for callers that want FIGAROH's first-run time)."""
+    prepared = Prepared(chain, cal)
+    try:
+        t0 = time.perf_counter()
+        prepared.solve()
+        seconds = time.perf_counter() - t0
+        return {"seconds": seconds, "heldout": prepared.heldout(fresh, truth),
+                "params": float(len(prepared.calib.calib_config["param_name"]))}
+    finally:
+        prepared.close()
