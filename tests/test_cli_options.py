@@ -111,7 +111,7 @@ def test_a_prismatic_joint_is_a_length(tmp_path: Path) -> None:
         read_csv(tmp_path / "mm.csv", chain=chain)
     message = str(exc.value)
     assert "prismatic joint values look like millimetres (torso_lift" in message and "positions x,y,z" in message
-    assert "revolute joint values look like degrees (turn up to 24)" in message and "torso_lift" not in \
+    assert "revolute joint values look like degrees (turn up to 24, beyond" in message and "torso_lift" not in \
         message.split("degrees")[1].split(")")[0]
     obs = read_csv(tmp_path / "mm.csv", chain=chain, units=Units("mm", "deg"))
     assert np.allclose(obs.q[:, 0], 0.35) and np.allclose(obs.q[4, 1], np.radians(24)) and np.allclose(obs.position[0],

@@ -78,8 +78,9 @@ def joint_unit_problems(q: np.ndarray, names: Sequence[str], prismatic: Sequence
                         units: Units = Units()) -> list[str]:
     """Joint columns whose values look like degrees (revolute) or millimetres (prismatic).
 
-    A revolute value beyond both one turn and 1.1 x the joint's limit cannot be radians; a
-    prismatic value beyond 10 x its stroke (or 30 m without limits) cannot be metres.
+    A revolute value beyond 1.1 x the joint's limit (a reading cannot be beyond it; 4 pi without
+    limits) cannot be radians; a prismatic value beyond 10 x its stroke (or 30 m without limits)
+    cannot be metres.
     """
     if q.size == 0:
         return []
@@ -91,11 +92,12 @@ def joint_unit_problems(q: np.ndarray, names: Sequence[str], prismatic: Sequence
         if prismatic[j]:
             if units.length is None and peak[j] > (30.0 if reach is None else max(10.0 * reach, 2.0)):
                 mm.append(f"{name} up to {peak[j]:.4g}")
-        elif units.angle is None and peak[j] > (4 * math.pi if reach is None else max(2 * math.pi, 1.1 * reach)):
+        elif units.angle is None and peak[j] > (4 * math.pi if reach is None else 1.1 * reach + 0.05):
             deg.append(f"{name} up to {peak[j]:.4g}")
     out = []
     if deg:
-        out.append("revolute joint values look like degrees (" + ", ".join(deg) + ")")
+        beyond = "" if lower is None else ", beyond the joint limits in radians"
+        out.append("revolute joint values look like degrees (" + ", ".join(deg) + beyond + ")")
     if mm:
         out.append("prismatic joint values look like millimetres (" + ", ".join(mm) + ")")
     return out
