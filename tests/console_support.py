@@ -67,15 +67,22 @@ class Site:
 
 
 @contextmanager
-def site(tmp: Path) -> Iterator[Site]:
-    """A daemon with cell ``motta`` on the ABB S3 and ROMER emulators, and the console in a thread."""
+def site(tmp: Path, faults: str | None = None) -> Iterator[Site]:
+    """A daemon with cell ``motta`` on the ABB S3 and ROMER emulators, and the console in a thread.
+
+    ``faults``: a calsvc.faults spec injected into the devices (docs/reliability.md)."""
     from calsvc.console.server import Server, ZenohOptions, bind, make_console
 
     endpoint = free_endpoint()
     state = tmp / "state"
     config = parse_config({"service": {"state_dir": str(state), "zenoh": {"listen": [endpoint]}},
                            "cells": {"motta": emulator_cell()}})
-    daemon = Daemon(config).start()
+    if faults is None:
+        daemon = Daemon(config).start()
+    else:
+        from calsvc.faults import FaultRegistry, parse
+
+        daemon = Daemon(config, FaultRegistry(parse(faults))).start()
     moves = Moves()
     world = daemon.cells["motta"].world
     assert world is not None

@@ -326,8 +326,13 @@ def test_the_event_stream_carries_the_cells_publications(users_file: Path, tmp_p
             assert next(lines) == "retry: 2000" and next(lines) == "event: hello"
             hub.publish_threadsafe(Event("cell-b", "progress", json.dumps({"campaign": "b-1", "done": 1})))
             hub.publish_threadsafe(Event("motta", "progress", json.dumps({"campaign": "m-1", "done": 2})))
-            got = [line for line in (next(lines) for _ in range(6)) if line.startswith(("event:", "data:"))]
-            assert got[-2:] == ["event: progress", 'data: {"campaign": "m-1", "done": 2}']  # cell-b filtered out
+            got = []
+            for line in lines:  # up to motta's event (a keepalive comes only after 15 quiet seconds)
+                got.append(line)
+                if line.startswith('data: {"campaign": "m-1"'):
+                    break
+            events = [line for line in got if line.startswith(("event:", "data:"))]
+            assert events == ["data: {}", "event: progress", 'data: {"campaign": "m-1", "done": 2}']  # not cell-b's
     assert hub.history["m-1"][0]["done"] == 2 and hub.subscribers == set()
 
 

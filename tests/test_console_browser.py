@@ -180,3 +180,26 @@ def test_viewer_sees_no_controls_and_a_forged_control_post_is_refused(live: Site
     assert len(listing) == 2 and all(c.status in ("done", "aborted") for c in listing)
     assert len(live.moves.moves) == before
     assert foreign_requests(driver, live.url) == []
+
+
+def test_a_protective_stop_shows_as_a_device_fault(tmp_path: Path, driver: Any) -> None:
+    """The robot stops itself at its 4th move and stays stopped: the campaign pauses with the reason."""
+    from selenium.webdriver.common.by import By
+
+    chromium_paths()
+    with site(tmp_path / "faulty", faults="robot.protective_stop=pose:4,robot.protective_hold=120") as s:
+        sign_in(driver, s.url, "olga")
+        wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#cells article[data-cell='motta']"), what="the cell")
+        csrf = driver.find_element(By.CSS_SELECTOR, "meta[name=csrf]").get_attribute("content")
+        cid = driver.execute_script("""return fetch('/api/cells/motta/campaigns', {method: 'POST', headers:
+            {'content-type': 'application/json', 'x-csrf-token': arguments[0]},
+            body: JSON.stringify({plan: 'random', count: 20, validation: 0, identify: false})})
+            .then(r => r.json()).then(b => b.id)""", csrf)
+        driver.get(f"{s.url}/cells/motta/campaigns/{cid}")
+        wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "paused", timeout=60,
+             what="the campaign to pause on the fault")
+        faults = wait(driver, lambda d: [li.text for li in d.find_elements(By.CSS_SELECTOR, "#faults li.fault")],
+                      what="the fault list")
+        assert any("protective stop" in f for f in faults), faults
+        assert "protective stop" in text_of(driver, "reason")
+        assert int(driver.find_element(By.ID, "progress-text").get_attribute("data-done")) == 3

@@ -101,7 +101,7 @@ def campaign(session: Session, cell: str, cid: str) -> str:
 <section class="card"><h2>Position error</h2>
 <p class="hint">Nominal model on the calibration poses measured so far (instrument frame registered), after each
 pose; after identification, the calibrated model on each pose set.</p>
-<svg id="chart" class="chart" viewBox="0 0 800 260" role="img" aria-label="position error per pose"></svg>
+<svg id="chart" class="chart" viewBox="0 0 800 290" role="img" aria-label="position error per pose"></svg>
 <table class="list"><thead><tr><th>set</th><th></th><th>mean (mm)</th><th>max (mm)</th><th>n</th></tr></thead>
 <tbody id="errors"></tbody></table></section>
 <section class="card"><h2>Device faults</h2><ul id="faults" class="faults"><li class="muted">none</li></ul>

@@ -174,7 +174,7 @@ function campaignsPage() {
 const FINAL = ["done", "aborted", "failed"];
 
 function chart(svg, points, after) {
-  const W = 800, H = 260, L = 60, R = 20, T = 15, B = 35;
+  const W = 800, H = 290, L = 60, R = 20, T = 10, B = 62;  // legend under the axis
   const pts = points.filter((p) => p.live_error);
   const total = Math.max(1, ...points.map((p) => p.total || 0));
   const afterVals = after ? Object.values(after).flatMap((s) => [s.mean, s.max]) : [];
@@ -191,7 +191,7 @@ function chart(svg, points, after) {
   }
   nodes.push(s("text", {x: 14, y: T + (H - T - B) / 2, class: "axis", transform: `rotate(-90 14 ${T + (H - T - B) / 2})`,
                         "text-anchor": "middle"}, "error (mm)"),
-             s("text", {x: L + (W - L - R) / 2, y: H - 6, class: "axis", "text-anchor": "middle"}, `poses done (of ${total})`));
+             s("text", {x: L + (W - L - R) / 2, y: H - B + 30, class: "axis", "text-anchor": "middle"}, `poses done (of ${total})`));
   for (const [key, cls] of [["mean", "mean"], ["max", "max"]]) {
     if (pts.length) nodes.push(s("polyline", {class: "line " + cls, points: pts.map((p) => `${x(p.done)},${y(p.live_error[key])}`).join(" ")}));
     for (const p of pts) nodes.push(s("circle", {class: "dot " + cls, cx: x(p.done), cy: y(p.live_error[key]), r: 2.5}));
@@ -199,13 +199,13 @@ function chart(svg, points, after) {
   if (after) {
     Object.entries(after).forEach(([set, st], i) => {
       nodes.push(s("line", {class: "after set-" + i, x1: L, x2: W - R, y1: y(st.mean), y2: y(st.mean)}),
-                 s("line", {class: "after set-" + i, x1: L + 262, x2: L + 287, y1: T + 10 + 16 * i, y2: T + 10 + 16 * i}),
-                 s("text", {class: "legend after-label set-" + i, x: L + 293, y: T + 14 + 16 * i},
-                   `after identification, ${set}: mean ${mm(st.mean)} mm`));
+                 s("line", {class: "after set-" + i, x1: L + 240 + 240 * i, x2: L + 262 + 240 * i, y1: H - 12, y2: H - 12}),
+                 s("text", {class: "legend after-label set-" + i, x: L + 268 + 240 * i, y: H - 8},
+                   `after, ${set}: ${mm(st.mean)} mm mean`));
     });
   }
-  nodes.push(s("text", {x: L + 8, y: T + 14, class: "legend mean"}, "● nominal mean"),
-             s("text", {x: L + 130, y: T + 14, class: "legend max"}, "● nominal max"));
+  nodes.push(s("text", {x: L, y: H - 8, class: "legend mean"}, "● nominal, mean"),
+             s("text", {x: L + 120, y: H - 8, class: "legend max"}, "● nominal, max"));
   svg.replaceChildren(...nodes);
   svg.dataset.points = String(pts.length);
 }
