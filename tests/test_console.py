@@ -223,8 +223,7 @@ def test_operator_controls_reach_the_daemon(console: tuple[TestClient, Recording
 
 
 def test_the_start_form_is_validated_like_the_cli(console: tuple[TestClient, RecordingMesh]) -> None:
-    from argparse import Namespace
-
+    from calsvc.cli.main import build_parser
     from calsvc.cli.service import start_request
 
     client, mesh = console
@@ -235,7 +234,10 @@ def test_the_start_form_is_validated_like_the_cli(console: tuple[TestClient, Rec
 
     cases = [({"plan": "spiral"}, "plan: must be motta, random or file"),
              ({"plan": "random", "count": "many"}, "count: must be an integer"),
-             ({"plan": "random", "validation": -1}, "validation: 0 or more"),
+             ({"plan": "random", "validation": -1}, "--validation -1: 0 (none) to 100000 poses"),
+             ({"plan": "random", "count": 0}, "--count 0: the random plan needs 1 to 100000 poses"),
+             ({"plan": "motta", "verify": 5, "identify": False}, "run after identification: drop --no-identify"),
+             ({"plan": "motta", "targets_name": "t.csv", "targets_csv": "x,y,z\n1,2\n"}, "t.csv"),
              ({"plan": "file"}, "choose a pose file"),
              ({"plan": "file", "poses_name": "cell7.csv", "poses_csv": "q1,q2\n0.1,0.2\n0.1,x\n"},
               "cell7.csv:3: joint values q1..qN must be numbers"),
@@ -252,9 +254,11 @@ def test_the_start_form_is_validated_like_the_cli(console: tuple[TestClient, Rec
     sent = mesh.calls[-1][3]
     assert sent.calibration[0].poses == [[0, 0.1, 0.2, 0, 0.5, 0]] and sent.validation[0].poses == [[0, 0.2, 0.2, 0, 0.5, 0]]
     assert not sent.identify
-    start({"plan": "motta", "seed": "5", "validation": "12", "name": " line 3 "})
-    cli = start_request(Namespace(plan="motta", poses=None, count=100, validation=12, seed=5, no_identify=False))
+    start({"plan": "motta", "seed": "5", "validation": "12", "verify": "7", "iso9283": "3", "name": " line 3 "})
+    argv = ["campaign", "start", "--seed", "5", "--validation", "12", "--verify", "7", "--iso9283", "3"]
+    cli = start_request(build_parser(argv).parse_args(argv))
     assert mesh.calls[-1][3] == cli.model_copy(update={"name": "line 3"})
+    assert [p.kind for p in cli.verification] == ["random", "iso9283"]
 
 
 def test_sign_out_and_removed_users_end_the_session(console: tuple[TestClient, RecordingMesh], users_file: Path,

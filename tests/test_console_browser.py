@@ -74,9 +74,9 @@ def test_operator_runs_a_campaign_sees_it_live_and_the_estop_stops_the_robot(liv
 
     seen: list[str] = []
     sign_in(driver, live.url, "olga")
-    wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#cells article[data-cell='motta']"), what="the cell card")
+    wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#cell-motta table.devices"), what="the cell and its devices")
     card = driver.find_element(By.ID, "cell-motta")
-    assert "robot" in card.text and "romer" in card.text and "abb-s3" in card.text
+    assert "robot" in card.text and "romer" in card.text and "abb-s3" in card.text and "idle" in card.text
     seen += foreign_requests(driver, live.url)
 
     # A short campaign to its end: the results page, the report and the downloads.

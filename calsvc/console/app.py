@@ -421,12 +421,15 @@ async def api_campaign(request: Request) -> Response:
 
 
 def start_request(form: dict[str, Any]) -> StartRequest:
-    """The campaign request of the start form, through the CLI's own builder (same checks, same errors)."""
-    from calsvc.cli.main import UsageError
+    """The campaign request of the start form: the form becomes ``calsvc campaign start`` arguments,
+    parsed by the CLI's own parser and built by its own builder (the same checks, the same errors)."""
+    from calsvc.cli.main import UsageError, build_parser
     from calsvc.cli.service import start_request as cli_start_request
 
-    def integer(name: str, default: int) -> int:
+    def integer(name: str, default: int | None) -> int | None:
         value = form.get(name, default)
+        if value is None or value == "":
+            return default
         if isinstance(value, bool) or not isinstance(value, int | str):
             raise HttpError(400, f"{name}: must be an integer")
         try:
@@ -437,25 +440,30 @@ def start_request(form: dict[str, Any]) -> StartRequest:
     plan = form.get("plan", "motta")
     if plan not in ("motta", "random", "file"):
         raise HttpError(400, f"plan: must be motta, random or file, not {plan!r}")
-    count, validation, seed = integer("count", 100), integer("validation", 30), integer("seed", 0)
-    if count < 1 and plan == "random":
-        raise HttpError(400, "count: at least one pose")
-    if validation < 0:
-        raise HttpError(400, "validation: 0 or more poses")
+    argv = ["campaign", "start", "--plan", plan]
+    for name, flag, default in (("count", "--count", 100), ("validation", "--validation", 30), ("seed", "--seed", 0),
+                                ("verify", "--verify", 0), ("iso9283", "--iso9283", None)):
+        value = integer(name, default)
+        if value is not None:
+            argv += [flag, str(value)]
+    if not form.get("identify", True):
+        argv.append("--no-identify")
     with tempfile.TemporaryDirectory(prefix="calsvc-console-") as tmp:
-        poses = None
-        if plan == "file":
-            text, filename = form.get("poses_csv"), str(form.get("poses_name") or "poses.csv")
-            if not isinstance(text, str) or not text.strip():
-                raise HttpError(400, "plan file: choose a pose file (CSV q1..qN[,set][,region])")
-            poses = Path(tmp) / (Path(filename).name or "poses.csv")
-            poses.write_text(text)
-        args = argparse.Namespace(plan=plan, poses=poses, count=count, validation=validation, seed=seed,
-                                  no_identify=not bool(form.get("identify", True)))
+        for field, flag, what in (("poses", "--poses", "pose file (CSV q1..qN[,set][,region])"),
+                                  ("targets", "--targets", "targets file (CSV x,y,z[,qx,qy,qz,qw][,region])")):
+            text, filename = form.get(f"{field}_csv"), str(form.get(f"{field}_name") or f"{field}.csv")
+            if field == "poses" and plan == "file" and (not isinstance(text, str) or not text.strip()):
+                raise HttpError(400, f"plan file: choose a {what}")
+            if isinstance(text, str) and text.strip() and (field == "targets" or plan == "file"):
+                path = Path(tmp) / field / (Path(filename).name or f"{field}.csv")
+                path.parent.mkdir()
+                path.write_text(text)
+                argv += [flag, str(path)]
+        args = build_parser(argv).parse_args(argv)
         try:
             request = cli_start_request(args)
         except UsageError as exc:
-            raise HttpError(400, str(exc).replace(f"{tmp}/", "")) from None
+            raise HttpError(400, re.sub(re.escape(tmp) + r"/\w+/", "", str(exc))) from None
         except ValidationError as exc:
             err = exc.errors()[0]
             raise HttpError(400, f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}") from None

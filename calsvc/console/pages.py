@@ -73,6 +73,9 @@ START_FORM = """<details class="card start" open><summary>Start a campaign</summ
 <label>Validation poses <input name="validation" type="number" min="0" value="30"></label>
 <label>Seed <input name="seed" type="number" value="0"></label>
 <label>Pose file <input name="poses" id="poses" type="file" accept=".csv,text/csv"></label>
+<label>Verification targets (random) <input name="verify" type="number" min="0" value="0"></label>
+<label>Verification targets file <input name="targets" id="targets" type="file" accept=".csv,text/csv"></label>
+<label>ISO 9283 pose test, cycles <input name="iso9283" type="number" min="1" placeholder="none"></label>
 <label>Name <input name="name" maxlength="200" placeholder="optional"></label>
 <label class="check"><input name="identify" type="checkbox" checked> identify and validate at the end</label>
 <button type="submit" id="start">Start</button></form></details>"""

@@ -152,9 +152,11 @@ function campaignsPage() {
       ev.preventDefault();
       const f = new FormData(form);
       const payload = {plan: f.get("plan"), count: f.get("count"), validation: f.get("validation"),
-                       seed: f.get("seed"), name: f.get("name"), identify: form.identify.checked};
-      const file = form.poses.files[0];
+                       seed: f.get("seed"), verify: f.get("verify"), iso9283: f.get("iso9283"), name: f.get("name"),
+                       identify: form.identify.checked};
+      const file = form.poses.files[0], targets = form.targets.files[0];
       if (payload.plan === "file" && file) { payload.poses_csv = await file.text(); payload.poses_name = file.name; }
+      if (targets) { payload.targets_csv = await targets.text(); payload.targets_name = targets.name; }
       const button = document.getElementById("start");
       button.disabled = true;
       try {
