@@ -14,7 +14,6 @@ Routes (every one but /login and /static needs a signed-in session):
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import logging
