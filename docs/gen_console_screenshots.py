@@ -3,7 +3,7 @@
     .venv/bin/python docs/gen_console_screenshots.py [OUT_DIR]     (default docs/img)
 
 Runs a daemon on the ABB S3 + ROMER emulators and the console in-process (tests/console_support.py),
-drives the pages as an operator and a viewer, and writes console-*.png. About a minute.
+drives the pages as an operator and a viewer, and writes console-*.png. About a minute and a half.
 """
 
 from __future__ import annotations
@@ -112,6 +112,20 @@ def main() -> None:
             driver.get(f"{s.url}/cells/motta/campaigns/{cid}")
             until(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "paused")
             shot(driver, out / "console-viewer.png", 700)
+        finally:
+            driver.quit()
+    # A protective stop at the 4th move that is not cleared: the campaign pauses, the fault is listed.
+    with tempfile.TemporaryDirectory() as tmp, site(Path(tmp), "robot.protective_stop=pose:4,"
+                                                     "robot.protective_hold=600") as s:
+        driver = start_browser(Path(tmp) / "profile")
+        try:
+            driver.set_window_size(1280, 1000)
+            sign_in(driver, s.url, "olga")
+            driver.get(s.url + "/cells/motta")
+            until(driver, lambda d: d.find_elements(By.ID, "start-form"))
+            driver.find_element(By.ID, "start").click()
+            until(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#faults li.fault"))
+            shot(driver, out / "console-fault.png")
         finally:
             driver.quit()
 

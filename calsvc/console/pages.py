@@ -26,9 +26,11 @@ def layout(title: str, body: str, session: Session | None, page: str, data: dict
                                 for t, h in [("Cells", "/"), *(crumbs or [])])
         scope = data.get("cell")
         label = "E-STOP" if scope else "E-STOP ALL CELLS"
+        conn = ('<span id="conn" class="conn" title="live updates">&#9679;</span>'
+                if page in ("cells", "campaigns", "campaign") else "")
         head = f"""<header class="bar">
 <nav class="crumbs">{nav}</nav>
-<div class="who"><span id="conn" class="conn" title="live updates">&#9679;</span>
+<div class="who">{conn}
 {escape(session.user)} <span class="role role-{session.role}">{session.role}</span>
 <form method="post" action="/logout" class="inline"><input type="hidden" name="csrf" value="{escape(session.csrf)}">
 <button type="submit" class="link">Sign out</button></form></div>

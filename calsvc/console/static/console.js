@@ -180,7 +180,8 @@ function chart(svg, points, after) {
   const pts = points.filter((p) => p.live_error);
   const total = Math.max(1, ...points.map((p) => p.total || 0));
   const afterVals = after ? Object.values(after).flatMap((s) => [s.mean, s.max]) : [];
-  const ymax = Math.max(1e-6, ...pts.map((p) => p.live_error.max), ...afterVals) * 1.1;
+  const values = [...pts.map((p) => p.live_error.max), ...afterVals];
+  const ymax = values.length ? Math.max(1e-6, ...values) * 1.1 : 1e-3;
   const x = (d) => L + (W - L - R) * d / total, y = (v) => T + (H - T - B) * (1 - v / ymax);
   const ns = "http://www.w3.org/2000/svg";
   const s = (tag, attrs, text) => { const n = document.createElementNS(ns, tag);
@@ -206,6 +207,8 @@ function chart(svg, points, after) {
                    `after, ${set}: ${mm(st.mean)} mm mean`));
     });
   }
+  if (!values.length) nodes.push(s("text", {x: L + (W - L - R) / 2, y: T + (H - T - B) / 2, class: "axis",
+    "text-anchor": "middle"}, "the first figure comes with the 4th measured calibration pose"));
   nodes.push(s("text", {x: L, y: H - 8, class: "legend mean"}, "● nominal, mean"),
              s("text", {x: L + 120, y: H - 8, class: "legend max"}, "● nominal, max"));
   svg.replaceChildren(...nodes);
