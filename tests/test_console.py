@@ -386,3 +386,15 @@ def test_repeated_failed_sign_ins_lock_the_name(console: tuple[TestClient, Recor
     sign_in(client, "victor")  # other names are not locked
     monkeypatch.setattr(app_module, "LOCK_WINDOW", 0.0)
     assert attempt(USERS["olga"][1]) == 303
+
+
+def test_a_long_campaigns_history_is_thinned_not_cut() -> None:
+    from calsvc.console.hub import HISTORY
+
+    hub = Hub()
+    for i in range(3 * HISTORY):
+        hub.publish(Event("motta", "progress", json.dumps({"campaign": "long", "done": i + 1, "total": 3 * HISTORY})))
+    done = [p["done"] for p in hub.history["long"]]
+    assert len(done) <= HISTORY and done[0] == 1 and done[-1] == 3 * HISTORY and done == sorted(done)
+    gaps = [b - a for a, b in zip(done, done[1:], strict=False)]
+    assert max(gaps) <= 3 * HISTORY / 500  # the whole curve: no gap wider than a pixel or two of the chart

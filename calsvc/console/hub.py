@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 QUEUE = 256
-HISTORY = 20000  # progress points kept per campaign
-CAMPAIGNS = 20  # campaigns whose progress history is kept
+HISTORY = 4000  # progress points kept per campaign; beyond, every other one is dropped (the whole curve stays)
+CAMPAIGNS = 10  # campaigns whose progress history is kept
 
 
 def point(progress: dict[str, Any]) -> dict[str, Any]:
@@ -75,8 +75,9 @@ class Hub:
                 return
             self.progress[campaign] = event.data
             points = self.history.setdefault(campaign, [])
-            if len(points) < HISTORY:
-                points.append(point(body))
+            if len(points) >= HISTORY:
+                points[:] = points[::2]
+            points.append(point(body))
             while len(self.history) > CAMPAIGNS:  # the newest campaigns only
                 oldest = next(iter(self.history))
                 self.history.pop(oldest)

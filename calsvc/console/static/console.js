@@ -197,7 +197,7 @@ function chart(svg, points, after) {
              s("text", {x: L + (W - L - R) / 2, y: H - B + 30, class: "axis", "text-anchor": "middle"}, `poses done (of ${total})`));
   for (const [key, cls] of [["mean", "mean"], ["max", "max"]]) {
     if (pts.length) nodes.push(s("polyline", {class: "line " + cls, points: pts.map((p) => `${x(p.done)},${y(p.live_error[key])}`).join(" ")}));
-    for (const p of pts) nodes.push(s("circle", {class: "dot " + cls, cx: x(p.done), cy: y(p.live_error[key]), r: 2.5}));
+    if (pts.length <= 300) for (const p of pts) nodes.push(s("circle", {class: "dot " + cls, cx: x(p.done), cy: y(p.live_error[key]), r: 2.5}));
   }
   if (after) {
     Object.entries(after).forEach(([set, st], i) => {
@@ -279,6 +279,7 @@ function campaignPage() {
   };
   handlers.progress = (p) => {
     if (p.campaign !== CAMPAIGN) return;
+    if (points.length >= 4000) points = points.filter((_, i) => i % 2 === 0);  // a long campaign: the whole curve, thinner
     points.push({done: p.done, total: p.total, pose: p.pose, status: p.status, live_error: p.live_error, after: p.after});
     if (p.after) after = p.after;
     show(p);
