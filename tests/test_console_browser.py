@@ -150,36 +150,59 @@ def test_operator_runs_a_campaign_sees_it_live_and_the_estop_stops_the_robot(liv
 def test_viewer_sees_no_controls_and_a_forged_control_post_is_refused(live: Site, driver: Any) -> None:
     from selenium.webdriver.common.by import By
 
-    sign_in(driver, live.url, "victor")
-    wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#cells article[data-cell='motta']"), what="the cell card")
-    assert driver.find_element(By.ID, "estop").is_enabled()  # the e-stop is everyone's
-    driver.get(live.url + "/cells/motta")
-    wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#campaigns tr[data-campaign]"), what="the campaign list")
-    assert driver.find_elements(By.ID, "start-form") == [] and driver.find_elements(By.TAG_NAME, "form") != []
-    rows = driver.find_elements(By.CSS_SELECTOR, "#campaigns tr[data-campaign]")
-    assert any("done" in r.text for r in rows) and any("aborted" in r.text for r in rows)
-    cid = rows[0].get_attribute("data-campaign")
-    driver.get(f"{live.url}/cells/motta/campaigns/{cid}")
-    wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status"), what="the live page")
-    buttons = [b.text.strip() for b in driver.find_elements(By.TAG_NAME, "button")]
-    assert buttons == ["Sign out", "E-STOP"], buttons
-    for control in ("pause", "resume", "abort", "controls", "start"):
-        assert driver.find_elements(By.ID, control) == [], control
-    before = len(live.moves.moves)
-    # The viewer's own session and CSRF token, a request the page never offers: refused by the server.
-    reply = driver.execute_script("""
-        const csrf = document.querySelector('meta[name=csrf]').content;
-        const post = (url, body) => fetch(url, {method: 'POST', headers: {'content-type': 'application/json',
-            'x-csrf-token': csrf}, body: JSON.stringify(body)}).then(async r => [r.status, await r.text()]);
-        return Promise.all([post('/api/cells/motta/campaigns', {plan: 'random', count: 5}),
-                            post(`/api/cells/motta/campaigns/${arguments[0]}/resume`, {}),
-                            post(`/api/cells/motta/campaigns/${arguments[0]}/abort`, {})]);""", cid)
-    for status, text in reply:
-        assert status == 403 and "viewer" in text, (status, text)
-    listing = live.daemon.journal.campaigns("motta")  # type: ignore[union-attr]
-    assert len(listing) == 2 and all(c.status in ("done", "aborted") for c in listing)
-    assert len(live.moves.moves) == before
-    assert foreign_requests(driver, live.url) == []
+    from calsvc.bus import keys
+    from calsvc.bus.messages import CampaignAbort, CampaignInfo, CampaignRef, CampaignStart
+    from calsvc.bus.rpc import call
+    from calsvc.campaign.plans import RandomPlan
+    from tests.test_daemon import client, wait_status
+
+    # An operator at a terminal starts a campaign and pauses it: something a viewer could try to resume.
+    bus = client(live.endpoint)
+    try:
+        start = CampaignStart(calibration=[RandomPlan(count=60, seed=8)], validation=[], identify=False)
+        cid = call(bus, keys.key("motta", keys.CAMPAIGN_START), start, CampaignInfo, timeout=30).id
+        call(bus, keys.key("motta", keys.CAMPAIGN_PAUSE), CampaignRef(campaign=cid), CampaignInfo, timeout=30)
+        wait_status(bus, "motta", cid, ("paused",))
+        campaigns = len(live.daemon.journal.campaigns("motta"))  # type: ignore[union-attr]
+
+        sign_in(driver, live.url, "victor")
+        wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#cells article[data-cell='motta']"), what="the cell")
+        assert driver.find_element(By.ID, "estop").is_enabled()  # the e-stop is everyone's
+        driver.get(live.url + "/cells/motta")
+        wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, f"#campaigns tr[data-campaign='{cid}']"),
+             what="the campaign list")
+        assert driver.find_elements(By.ID, "start-form") == [] and driver.find_elements(By.TAG_NAME, "form") != []
+        assert "paused" in driver.find_element(By.CSS_SELECTOR, f"#campaigns tr[data-campaign='{cid}']").text
+        driver.get(f"{live.url}/cells/motta/campaigns/{cid}")
+        wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "paused",
+             what="the live page")
+        buttons = [b.text.strip() for b in driver.find_elements(By.TAG_NAME, "button")]
+        assert buttons == ["Sign out", "E-STOP"], buttons
+        for control in ("pause", "resume", "abort", "controls", "start"):
+            assert driver.find_elements(By.ID, control) == [], control
+        before = -1
+        while before != len(live.moves.moves):  # the pose in flight at the pause has finished
+            before = len(live.moves.moves)
+            time.sleep(0.5)
+        paused = wait_status(bus, "motta", cid, ("paused",))
+        # The viewer's own session and CSRF token, requests the page never offers: refused by the server.
+        reply = driver.execute_script("""
+            const csrf = document.querySelector('meta[name=csrf]').content;
+            const post = (url, body) => fetch(url, {method: 'POST', headers: {'content-type': 'application/json',
+                'x-csrf-token': csrf}, body: JSON.stringify(body)}).then(async r => [r.status, await r.text()]);
+            return Promise.all([post('/api/cells/motta/campaigns', {plan: 'random', count: 5}),
+                                post(`/api/cells/motta/campaigns/${arguments[0]}/resume`, {}),
+                                post(`/api/cells/motta/campaigns/${arguments[0]}/abort`, {})]);""", cid)
+        for status, text in reply:
+            assert status == 403 and "viewer" in text, (status, text)
+        time.sleep(0.5)
+        still = wait_status(bus, "motta", cid, ("paused",))
+        assert still.measured == paused.measured and len(live.moves.moves) == before
+        assert len(live.daemon.journal.campaigns("motta")) == campaigns  # type: ignore[union-attr]
+        assert foreign_requests(driver, live.url) == []
+        call(bus, keys.key("motta", keys.CAMPAIGN_ABORT), CampaignAbort(campaign=cid), CampaignInfo, timeout=40)
+    finally:
+        bus.close()
 
 
 def test_a_protective_stop_shows_as_a_device_fault(tmp_path: Path, driver: Any) -> None:
