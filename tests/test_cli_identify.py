@@ -83,7 +83,10 @@ HEAD = "pose,q1,q2,q3,q4,q5,q6,marker,x,y,z\n"
         (HEAD + "".join(f"{i},0.1,0.2,0.1,0,0.3,0,m,{1000 + i},{500 + i},800\n" for i in range(30)),
          "look like millimetres"),
         (HEAD + "".join(f"{i},{10 * i},0.2,0.1,0,0.3,0,m,1,0.5,0.8\n" for i in range(30)), "look like degrees"),
-        (HEAD + "".join(f"{i},{0.1 * i},0.2,0.1,0,0.3,0,m,1,0.5,0.8\n" for i in range(3)), "identify only"),
+        (HEAD + "".join(f"{i},{0.1 * i},0.2,0.1,0,0.3,0,m,{1 + 0.05 * i},{0.5 + 0.1 * i},0.8\n" for i in range(3)),
+         "identify only"),
+        # The same point whatever the joints: not this robot's marker (before that check: "identify only").
+        (HEAD + "".join(f"{i},{0.1 * i},0.2,0.1,0,0.3,0,m,1,0.5,0.8\n" for i in range(3)), "measured points spread"),
         (HEAD + "0,0,0,0,0,0\n", "bad.csv:2: 6 fields, the header has 11"),
     ],
 )

@@ -528,8 +528,6 @@ def calibrate(
                         opts.tol)
         frame_kept = [frame_candidates[i] for i in local.kept]
     before = _solve(_Problem(model, obs, frame_kept, x0, opts), opts)
-    if opts.check_data:
-        _check_motion(model, before.x, obs, opts)
     prior_sigma = _prior_sigma(model, opts.priors)
     x_struct = _structure_point(model, before.x, prior_sigma)
     shared: dict[bytes, tuple[Array, Array]] = {}
@@ -545,6 +543,7 @@ def calibrate(
                 f"{obs.n_poses} poses identify only {ident.rank} of the {needed} identifiable parameters; "
                 f"measure at least {max(min_poses, 2 * min_poses)} well-spread poses"
             )
+        _check_motion(model, before.x, obs, opts)
     if ident.condition > opts.condition_warning:
         warnings.append(
             f"condition number {ident.condition:.3g}: the poses are poorly spread, some parameters are weakly "
