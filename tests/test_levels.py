@@ -143,3 +143,26 @@ def test_nominal_is_returned_and_said_when_nothing_helps() -> None:
     assert not sel.calibration_helped
     assert any("no model level beats the nominal model" in w for w in sel.warnings)
     assert sel.result.identifiability.kept_names == [f"base.{c}" for c in ("tx", "ty", "tz", "rx", "ry", "rz")]
+
+
+def test_warnings_for_few_poses_and_a_validation_that_got_worse() -> None:
+    from types import SimpleNamespace
+
+    from calsvc.core.selection import Selection, selection_warnings
+    from calsvc.core.stats import ErrorStats
+
+    def stats(rms_value: float) -> ErrorStats:
+        return ErrorStats(rms_value, rms_value, rms_value, 0.0, 10)
+
+    worse = SimpleNamespace(statistics={"validation": {"before": stats(1e-3), "after": stats(1.2e-3)}})
+    scores = [LevelScore("nominal", 6, 2e-3, 1e-4, [], 0.0), LevelScore("geometric", 27, 1e-3, 1e-4, [], 0.0,
+                                                                         worse)]  # type: ignore[arg-type]
+    obs = type("O", (), {"n_poses": 40})()
+    text = " | ".join(selection_warnings(Selection("geometric", scores, 5, 0.0), obs, None))  # type: ignore[arg-type]
+    assert "40 poses for 27 parameters" in text
+    assert "validation RMS after calibration (1.200 mm) is worse than before (1.000 mm)" in text
+    assert "beats the nominal" not in text
+    obs.n_poses = 81  # type: ignore[attr-defined]
+    better = SimpleNamespace(statistics={"validation": {"before": stats(1e-3), "after": stats(0.2e-3)}})
+    scores[1].result = better  # type: ignore[assignment]
+    assert selection_warnings(Selection("geometric", scores, 5, 0.0), obs, None) == []  # type: ignore[arg-type]

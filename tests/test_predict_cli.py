@@ -131,3 +131,25 @@ def test_html_report_shows_the_level_table(identified: tuple[Path, Path, World, 
     for level in ("nominal", "frame", "offsets", "geometric", "compliance", "cyclic"):
         assert f"<td>{level}</td>" in text
     assert "µrad/(N m)" in text  # compliance parameters in their own unit
+
+
+def test_predict_full_pose_markers_writes_orientations(tmp_path: Path) -> None:
+    """A full-pose calibration (rigid-body markers): P.csv carries qx,qy,qz,qw, the fit's orientation."""
+    from calsvc import robots
+    from calsvc.core import se3
+    from tests.simdata import Truth
+
+    chain = robots.load("ur10e")
+    truth = Truth(chain, seed=2, markers={"body": se3.transform(se3.exp3(np.array([0.1, 0.2, -0.1])),
+                                                                np.array([0.02, 0.0, 0.08]))})
+    write_csv(tmp_path / "cal.csv", truth.observe(40, sigma=20e-6, full_pose=True))
+    out = tmp_path / "r"
+    assert main(["identify", "--robot", "ur10e", "--observations", str(tmp_path / "cal.csv"), "--model", "geometric",
+                 "--sigma", "2e-5", "--out", str(out), "--json"]) == 0
+    assert main(["predict", str(out), "--joints", str(tmp_path / "cal.csv"), "--out", str(tmp_path / "p.csv")]) == 0
+    rows = _read(tmp_path / "p.csv")
+    assert list(rows[0])[-4:] == ["qx", "qy", "qz", "qw"]
+    cal = read_csv(tmp_path / "cal.csv")
+    quat = np.array([[float(r[c]) for c in ("qx", "qy", "qz", "qw")] for r in rows])
+    rel = se3.log3(np.swapaxes(se3.quat_to_matrix(quat), -1, -2) @ se3.quat_to_matrix(cal.quaternion))
+    assert np.max(np.linalg.norm(rel, axis=1)) < 1e-3  # within the (noise-free) orientations' fit
