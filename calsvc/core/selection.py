@@ -13,8 +13,9 @@ Levels, from the simplest (each contains the one before):
 :func:`select_model` fits every level on all the poses with :func:`calsvc.core.identify.calibrate`
 and scores it by k-fold cross-validation split by pose (every row of a pose in the same fold).
 The folds are not refitted from scratch: each fold's fit is the Gauss-Newton step from the
-all-pose solution on the other folds' rows (the linearised k-fold estimate, exact for a linear
-model and within a few per cent here, where the errors are small). The chosen level is the
+all-pose solution on the other folds' rows, with the fit's own data weights (stated sigma x the
+noise scale it estimated) and prior rows (the MAP fit): the linearised k-fold estimate, exact
+for a linear model and within 10 % of refitting each fold in the tests. The chosen level is the
 simplest whose CV RMS is within one standard error of the best (the one-standard-error rule);
 when that is ``nominal``, calibration did not help and the result says so.
 """
