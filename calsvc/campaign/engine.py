@@ -30,6 +30,7 @@ from calsvc.campaign.safety import Safety
 from calsvc.config import CellConfig, ModelConfig
 from calsvc.core.frames import register
 from calsvc.core.identify import InsufficientData
+from calsvc.core.priors import Priors
 from calsvc.core.stats import error_stats, position_errors
 from calsvc.errors import (
     DeviceError,
@@ -603,7 +604,8 @@ class Runner:
         try:
             summary, out = identify_campaign(self.journal, self.campaign, self.cell, self.safety,
                                              self.source_urdf, self.results_dir, self.primary,
-                                             source=self.model_origin, model=self.config.model)
+                                             source=self.model_origin, model=self.config.model,
+                                             priors=self.config.identify_priors())
         except (InsufficientData, ValueError) as exc:
             self._finish("failed", f"identification: {exc}")
             return
@@ -624,10 +626,12 @@ def _after(summary: dict[str, Any] | None) -> dict[str, Stats] | None:
 def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety, source_urdf: str,
                       results_dir: Path, instrument: str | None = None,
                       loss: str = "linear", source: str = "", model: ModelConfig | None = None,
-                      ) -> tuple[dict[str, Any], Path]:
+                      priors: Priors | None = None) -> tuple[dict[str, Any], Path]:
     """Identify from the journalled calibration poses, validate on the held-out ones, write the result dir.
 
-    ``model`` (the cell's model table) gives the level (default auto), folds and payload.
+    ``model`` (the cell's model table) gives the level (default auto), folds and payload; ``priors``
+    the cell's priors. Degenerate data (markers that do not move with the robot, an implausible
+    before error) raise :class:`calsvc.core.identify.DegenerateData`: the campaign ends ``failed``.
     """
     from calsvc.core.identify import IdentifyOptions
     from calsvc.core.selection import identify
@@ -647,7 +651,7 @@ def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety
     except (ValueError, RuntimeError):
         gravity = torques = None
     result, selection = identify(level, safety.nominal, cal, val, marker0=safety.markers,
-                                 options=IdentifyOptions(loss=loss),  # type: ignore[arg-type]
+                                 options=IdentifyOptions(loss=loss, priors=Priors() if priors is None else priors),  # type: ignore[arg-type]
                                  torques=torques, folds=model.folds if model is not None else 5)
     chosen = selection.chosen if selection is not None else level
     out = results_dir / cell / campaign

@@ -70,6 +70,22 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="robust loss against outliers")
     p.add_argument("--sigma", type=float, default=50e-6,
                    help="position 1-sigma in metres for rows without a sigma column")
+    p.add_argument("--angular-sigma", type=float, default=0.5e-3, metavar="RAD",
+                   help="orientation 1-sigma in radians for full-pose rows (default 5e-4)")
+    p.add_argument("--prior", action="append", default=[], metavar="NAME=SIGMA",
+                   help="prior 1-sigma of a parameter group (lengths, angles, joint-offsets, markers, base) or of "
+                        "a parameter / prefix (joint2.q0, joint6.), with a unit (mm, um, mrad, deg, ...) or 'free'; "
+                        "repeatable. Defaults: lengths=1mm angles=2mrad joint-offsets=5mrad base=free")
+    p.add_argument("--marker-tolerance", default="5mm", metavar="LENGTH",
+                   help="how far a marker may be from its stated offset: its prior 1-sigma (default 5mm; "
+                        "metres without a unit)")
+    p.add_argument("--no-priors", action="store_true",
+                   help="maximum likelihood: no prior at all (parameters may drift along directions the data "
+                        "hardly see)")
+    p.add_argument("--outlier-sigma", type=float, default=5.0, metavar="K",
+                   help="a pose is an outlier when a marker is off by more than K x the typical error (default 5)")
+    p.add_argument("--keep-outliers", action="store_true",
+                   help="flag outlier poses but keep them in the fit and the statistics")
     p.add_argument("--max-iterations", type=int, default=100, help="Levenberg-Marquardt iteration limit")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     levels.add_options(p)
@@ -162,9 +178,35 @@ def expand_parameters(specs: Sequence[str], names: Sequence[str], joints: Sequen
     return tuple(out)
 
 
+def parse_priors(specs: list[str], marker_tolerance: str, none: bool) -> Any:
+    """The priors the identify flags describe (a calsvc.core.priors.Priors; None: maximum likelihood)."""
+    from calsvc.core.priors import PriorError, Priors, apply_spec, parse_value
+
+    if none:
+        if specs:
+            raise UsageError("--no-priors and --prior exclude each other")
+        return None
+    try:
+        try:
+            tolerance = float(marker_tolerance)
+        except ValueError:
+            tolerance, kind = parse_value(marker_tolerance)
+            if kind == "angle":
+                raise PriorError(f"{marker_tolerance!r} is an angle; a marker tolerance is a length") from None
+        if not tolerance > 0:
+            raise PriorError(f"{marker_tolerance!r}: must be positive")
+        priors = Priors().with_group("marker-lengths", tolerance)
+        for spec in specs:
+            priors = apply_spec(priors, spec)
+    except PriorError as exc:
+        raise UsageError(f"--prior/--marker-tolerance: {exc}") from None
+    return priors
+
+
 def run_identify(args: argparse.Namespace) -> int:
     from calsvc.core.errormodel import ErrorModel
     from calsvc.core.identify import IdentifyOptions, InsufficientData
+    from calsvc.core.priors import PriorError
     from calsvc.io.models import load_model
     from calsvc.io.observations import InputError, read_csv
     from calsvc.io.results import write_result_dir
@@ -172,6 +214,9 @@ def run_identify(args: argparse.Namespace) -> int:
 
     if not (math.isfinite(args.sigma) and args.sigma > 0):
         raise UsageError(f"--sigma {args.sigma:g}: must be a positive number of metres, e.g. 5e-5")
+    if not args.angular_sigma > 0 or not args.outlier_sigma > 0:
+        raise UsageError("--angular-sigma and --outlier-sigma must be positive")
+    priors = parse_priors(args.prior, args.marker_tolerance, args.no_priors)
     if args.max_iterations < 1:
         raise UsageError(f"--max-iterations {args.max_iterations}: must be at least 1")
     units = units_option(args.units)
@@ -195,10 +240,14 @@ def run_identify(args: argparse.Namespace) -> int:
         # fitted unless --fix names them.
         free = (*free, *[n for n in names if n.startswith(("base.", "marker.")) and n not in free])
     options = IdentifyOptions(loss=args.loss, default_sigma=args.sigma, max_iterations=args.max_iterations,
-                              fit_base=base0 is None, fixed=fixed, free=free)
+                              fit_base=base0 is None, fixed=fixed, free=free, angular_sigma=args.angular_sigma,
+                              priors=priors, outlier_sigma=args.outlier_sigma,
+                              refit_without_outliers=not args.keep_outliers)
     try:
         with busy(f"identifying {chain.name} from {cal.n_poses} poses", quiet=args.json):
             fitted = levels.identify_level(args, source, cal, val, markers, options, base0=base0)
+    except PriorError as exc:
+        raise UsageError(f"--prior: {exc}") from None
     except InsufficientData as exc:
         raise InputError(f"{args.observations}: {exc}") from exc
     regions = {"calibration": read_regions(args.observations)}
@@ -238,11 +287,26 @@ def print_summary(report: dict, out: Path) -> None:  # type: ignore[type-arg]
             st = phases[phase]
             table.add_row(label, phase, *(f"{st[k] * 1e3:.4f}" for k in ("mean", "rms", "max", "std")),
                           str(st["count"]))
+    orientation = report.get("orientation_statistics") or {}
+    for label, phases in orientation.items():
+        for phase in ("before", "after"):
+            st = phases[phase]
+            table.add_row(f"{label} (mrad)", phase, *(f"{st[k] * 1e3:.4f}" for k in ("mean", "rms", "max", "std")),
+                          str(st["count"]))
     console.print(table)
+    held = len(report.get("held_at_nominal") or [])
     console.print(
-        f"{report['identifiable']} of {report['candidates']} parameters identifiable, "
-        f"condition number {report['condition_number']:.3g}; results in {out}"
+        f"{report['identifiable']} of {report['candidates']} parameters identifiable"
+        + (f", {report['identifiable'] - held} determined by the data ({held} held at nominal)" if held else "")
+        + f", condition number {report['condition_number']:.3g}; results in {out}"
     )
+    noise = report.get("noise")
+    if noise:
+        line = f"noise: stated {noise['stated_sigma'] * 1e6:.3g} um, residuals {noise['sigma'] * 1e6:.3g} um"
+        if noise.get("angular_sigma") is not None:
+            line += (f"; angular stated {noise['stated_angular_sigma'] * 1e3:.3g} mrad, "
+                     f"residuals {noise['angular_sigma'] * 1e3:.3g} mrad")
+        console.print(line)
     for w in report["warnings"]:
         console.print(f"[yellow]warning:[/] {w}")
 

@@ -103,6 +103,9 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="the daemon's calsvc.toml (its zenoh section is used)")
     p.add_argument("--zenoh-config", type=Path,
                    help="a zenoh JSON5 client configuration (a site mesh: TLS certificates, user/password)")
+    p.add_argument("--credentials", type=Path, default=None,
+                   help="a file holding one `user:password` line, for a daemon that asks for credentials "
+                   "([service.zenoh] credentials); default $CALSVC_CREDENTIALS")
     p.add_argument("--cell", help="cell name (default: the only cell that is alive)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for a reply")
     p.add_argument("--json", action="store_true", help="machine-readable output")
@@ -197,6 +200,10 @@ class Client:
             zconf = ZenohConfig(listen=[], connect=[args.connect or DEFAULT_ENDPOINT])
         if args.connect and args.config is not None:
             zconf = zconf.model_copy(update={"connect": [args.connect]})
+        user, password = _credentials(getattr(args, "credentials", None))
+        if user is not None:
+            zconf = zconf.model_copy(update={"overrides": {**zconf.overrides, "transport/auth/usrpwd/user": user,
+                                                          "transport/auth/usrpwd/password": password}})
         if getattr(args, "zenoh_config", None) is not None:
             try:
                 native = zenoh.Config.from_file(str(args.zenoh_config))
@@ -227,7 +234,8 @@ class Client:
             return cells[0]
         self.close()
         if not cells:
-            raise UsageError("no calsvc daemon answers (is `calsvc serve` running? check --connect)")
+            raise UsageError("no calsvc daemon answers (is `calsvc serve` running? check --connect; a daemon "
+                             "that asks for credentials needs --credentials)")
         raise UsageError(f"several cells are alive ({', '.join(cells)}): choose one with --cell")
 
     def cells(self) -> list[str]:
@@ -257,6 +265,24 @@ class Client:
 
 BAD_INPUT_CODES = ("bad_request", "invalid", "not_found")
 """Error replies that mean the request was wrong (exit 2), not that something failed (exit 1)."""
+
+
+def _credentials(path: Path | None) -> tuple[str | None, str | None]:
+    """The `user:password` of a credentials file (or $CALSVC_CREDENTIALS); (None, None) without one."""
+    import os
+
+    if path is None and os.environ.get("CALSVC_CREDENTIALS"):
+        path = Path(os.environ["CALSVC_CREDENTIALS"])
+    if path is None:
+        return None, None
+    try:
+        line = next((ln.strip() for ln in path.read_text().splitlines() if ln.strip()), "")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: cannot read the credentials: {getattr(exc, 'strerror', None) or exc}") from None
+    user, sep, password = line.partition(":")
+    if not sep or not user or not password:
+        raise UsageError(f"{path}: expected one line user:password")
+    return user, password
 
 
 class CommandFailed(Exception):
@@ -610,6 +636,9 @@ def _figures(msg: Any) -> str:
         name = "validation" if "validation" in msg.after else next(iter(msg.after))
         st = msg.after[name]
         parts.append(f"after ({name}) {st.mean * 1e3:.3f}/{st.max * 1e3:.2f} mm")
+        if "verification" in msg.after:
+            v = msg.after["verification"]
+            parts.append(f"verified {v.mean * 1e3:.3f}/{v.max * 1e3:.2f} mm")
     if msg.skipped:
         parts.append(f"{msg.skipped} skipped")
     return "  ".join(parts)
@@ -649,15 +678,18 @@ def run_demo(args: argparse.Namespace) -> int:
     temporary = args.state_dir is None
     if temporary:
         args.state_dir = Path(tempfile.mkdtemp(prefix=f"calsvc-demo-{args.cell}-"))
+    code = 1
     try:
-        return _run_fault_demo(args) if args.faults is not None else _run_demo(args)
+        code = _run_fault_demo(args) if args.faults is not None else _run_demo(args)
+        return code
     finally:
         if temporary:
             if args.keep:
                 print(f"state dir kept: {args.state_dir}", file=sys.stderr)
             else:
                 shutil.rmtree(args.state_dir, ignore_errors=True)
-                print(f"removed the temporary state dir {args.state_dir} (--keep keeps it)", file=sys.stderr)
+                if code == 0:  # an error stays the one line it is
+                    print(f"removed the temporary state dir {args.state_dir} (--keep keeps it)", file=sys.stderr)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
