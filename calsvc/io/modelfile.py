@@ -30,6 +30,7 @@ origin and its motion about/along its axis.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,10 +91,17 @@ def model_document(model: CalibratedModel, robot: str, gravity: GravitySpec | No
     }
 
 
+def dumps(doc: Mapping[str, Any]) -> str:
+    """JSON text of a model document, each vector on one line."""
+    text = json.dumps(doc, indent=2)
+    return re.sub(r"\[\s*(-?[0-9][^\[\]{}]*?)\s*\]",
+                  lambda m: "[" + ", ".join(v.strip() for v in m.group(1).split(",")) + "]", text) + "\n"
+
+
 def write_model_file(directory: Path, model: CalibratedModel, robot: str, gravity: GravitySpec | None) -> None:
     """DIR/model.json (and DIR/nominal.urdf for the gravity torques of a compliant model)."""
     doc = model_document(model, robot, gravity)
-    (directory / FILENAME).write_text(json.dumps(doc, indent=2) + "\n")
+    (directory / FILENAME).write_text(dumps(doc))
     if doc["gravity"] is not None:
         assert gravity is not None
         (directory / GRAVITY_URDF).write_text(gravity.urdf)
@@ -216,7 +224,7 @@ def model_files(result: Any, level: str, robot: str, gravity: GravitySpec | None
     from calsvc.core.calibrated import from_result
 
     doc = model_document(from_result(result, level), robot, gravity)
-    out = {FILENAME: json.dumps(doc, indent=2) + "\n"}
+    out = {FILENAME: dumps(doc)}
     if doc["gravity"] is not None and gravity is not None:
         out[GRAVITY_URDF] = gravity.urdf
     return out
