@@ -202,8 +202,9 @@ def test_shutdown_during_verification_resumes_without_repeating_a_move(tmp_path:
     measured = {p.idx: p.q for p in journal.poses(cid, "measured") if p.set == "verification"}
     assert 3 <= len(measured) < 8
     holder.pop("cell")
-    cell.resume_crashed()
+    cell.resume_crashed()  # as a restarted daemon does: the campaign waits for an operator's resume
     assert cell.runner is not None
+    cell.runner.resume()
     cell.runner.join(120)
     row = journal.campaign(cid)
     assert row is not None and row.status == "done", row.reason
@@ -212,3 +213,31 @@ def test_shutdown_during_verification_resumes_without_repeating_a_move(tmp_path:
     assert all(after[i] == q for i, q in measured.items())  # the moves already measured were kept
     plans = [b for _, _, b in journal.documents(cid, "event") if b.get("phase") == "verification-plan"]
     assert [len(b["poses"]) for b in plans] == [8, 8 - len(measured)]
+
+
+def test_campaign_start_verification_options(tmp_path: Path) -> None:
+    from argparse import Namespace
+
+    from calsvc.cli.service import start_request
+    from calsvc.cli.main import UsageError
+
+    def args(**kw: Any) -> Namespace:
+        base = {"plan": "motta", "poses": None, "count": 100, "validation": 10, "seed": 2, "no_identify": False,
+                "verify": 0, "targets": None, "iso9283": None}
+        return Namespace(**(base | kw))
+
+    path = tmp_path / "t.csv"
+    path.write_text("x,y,z,qx,qy,qz,qw,region\n1.0,0.1,1.0,1,0,0,0,hole-1\n")
+    req = start_request(args(verify=12, targets=path, iso9283=30))
+    kinds = [p.kind for p in req.verification]
+    assert kinds == ["random", "cartesian", "iso9283"]
+    assert req.verification[0].count == 12 and req.verification[1].regions == ["hole-1"]
+    assert req.verification[1].targets == [[1.0, 0.1, 1.0, 1.0, 0.0, 0.0, 0.0]] and req.verification[2].cycles == 30
+    assert start_request(args()).verification == []
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y\n1,2\n")
+    for kw, message in (({"targets": bad}, "bad.csv:1: need a header with x,y,z"),
+                        ({"verify": -1}, "--verify"), ({"iso9283": 0}, "--iso9283 0"),
+                        ({"verify": 3, "no_identify": True}, "drop --no-identify")):
+        with pytest.raises(UsageError, match=message):
+            start_request(args(**kw))

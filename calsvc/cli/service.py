@@ -341,24 +341,25 @@ def start_request(args: argparse.Namespace) -> Any:
     else:
         calibration = [MottaPlan(seed=args.seed)]
     verification: list[Any] = []
-    if args.verify < 0:
+    verify, targets, iso = getattr(args, "verify", 0), getattr(args, "targets", None), getattr(args, "iso9283", None)
+    if verify < 0:
         raise UsageError("--verify: the number of verification targets must be 0 or more")
-    if args.verify:
-        verification.append(RandomPlan(count=args.verify, seed=args.seed + 2000))
-    if args.targets is not None:
+    if verify:
+        verification.append(RandomPlan(count=verify, seed=args.seed + 2000))
+    if targets is not None:
         from calsvc.campaign.plans import PlanError, read_targets
 
         try:  # read here and send the targets: the daemon may run on another machine
-            rows, regions = read_targets(args.targets)
+            rows, regions = read_targets(targets)
         except PlanError as exc:
             raise UsageError(str(exc)) from None
         if not rows:
-            raise UsageError(f"{args.targets}: no targets")
+            raise UsageError(f"{targets}: no targets")
         verification.append(CartesianPlan(targets=rows, regions=regions))
-    if args.iso9283 is not None:
-        if args.iso9283 < 1:
-            raise UsageError("--iso9283: at least one cycle")
-        verification.append(Iso9283Plan(cycles=args.iso9283, seed=args.seed))
+    if iso is not None:
+        if not 1 <= iso <= 1000:
+            raise UsageError(f"--iso9283 {iso}: 1 to 1000 cycles")
+        verification.append(Iso9283Plan(cycles=iso, seed=args.seed))
     if verification and args.no_identify:
         raise UsageError("--verify, --targets and --iso9283 run after identification: drop --no-identify")
     return CampaignStart(calibration=calibration, validation=validation, seed=args.seed,
