@@ -218,8 +218,8 @@ def test_shutdown_during_verification_resumes_without_repeating_a_move(tmp_path:
 def test_campaign_start_verification_options(tmp_path: Path) -> None:
     from argparse import Namespace
 
-    from calsvc.cli.service import start_request
     from calsvc.cli.main import UsageError
+    from calsvc.cli.service import start_request
 
     def args(**kw: Any) -> Namespace:
         base = {"plan": "motta", "poses": None, "count": 100, "validation": 10, "seed": 2, "no_identify": False,
