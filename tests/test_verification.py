@@ -241,3 +241,25 @@ def test_campaign_start_verification_options(tmp_path: Path) -> None:
                         ({"verify": 3, "no_identify": True}, "drop --no-identify")):
         with pytest.raises(UsageError, match=message):
             start_request(args(**kw))
+
+
+def test_the_regional_grid_file_is_a_cartesian_plan(tmp_path: Path) -> None:
+    """`calsvc regional grid` writes tool poses a cartesian plan runs as they are (Scraggs's grids)."""
+    from calsvc.cli.main import main
+
+    grid = tmp_path / "grid.csv"
+    assert main(["regional", "grid", "--regions", "deploy/cells/kr240-fixture.yaml", "--out", str(grid)]) == 0
+    lines = grid.read_text().splitlines()
+    (tmp_path / "top.csv").write_text("\n".join([lines[0]] + [r for r in lines[1:] if r.startswith("top,")]) + "\n")
+    chain = robots.load("kr240_r2900")
+    safety = Safety.for_cell(chain, CellConfig.model_validate(
+        {"robot": {"driver": "sim"}, "instruments": [{"driver": "sim"}], "model": {"robot": "kr240_r2900"},
+         "markers": {"tcp": [0.0, 0.0, 0.4]}}))
+    poses = list(expand(CartesianPlan(path=str(tmp_path / "top.csv")), safety, "calibration"))
+    assert len(poses) == 75 and {p.region for p in poses} == {"top"}
+    assert all(p.reason is None for p in poses)
+    for p in poses[::10]:
+        tip = chain.fk(np.array(p.q))
+        tcp = tip[:3, :3] @ np.array([0.0, 0.0, 0.4]) + tip[:3, 3]
+        assert tcp == pytest.approx(p.target[:3], abs=1e-5)
+        assert np.linalg.norm(se3.log3(tip[:3, :3].T @ se3.quat_to_matrix(np.array(p.target[3:])))) < 1e-5
