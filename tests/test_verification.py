@@ -234,6 +234,8 @@ def test_campaign_start_verification_options(tmp_path: Path) -> None:
     assert req.verification[0].count == 12 and req.verification[1].regions == ["hole-1"]
     assert req.verification[1].targets == [[1.0, 0.1, 1.0, 1.0, 0.0, 0.0, 0.0]] and req.verification[2].cycles == 30
     assert start_request(args()).verification == []
+    cart = start_request(args(plan="cartesian", poses=path))
+    assert cart.calibration[0].kind == "cartesian" and cart.calibration[0].regions == ["hole-1"]
     bad = tmp_path / "bad.csv"
     bad.write_text("x,y\n1,2\n")
     for kw, message in (({"targets": bad}, "bad.csv:1: need a header with x,y,z"),

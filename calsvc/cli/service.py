@@ -42,9 +42,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     csub = c.add_subparsers(dest="verb", required=True, metavar="VERB")
     start = csub.add_parser("start", help="start a campaign")
     _client_args(start)
-    start.add_argument("--plan", choices=["motta", "random", "file"], default="motta",
-                       help="calibration plan: Motta's five cubes, random joint poses, or --poses FILE")
-    start.add_argument("--poses", type=Path, help="CSV of joint targets q1..qN [,set][,region] (with --plan file)")
+    start.add_argument("--plan", choices=["motta", "random", "file", "cartesian"], default="motta",
+                       help="calibration plan: Motta's five cubes, random joint poses, --poses FILE of joint "
+                       "targets, or --poses FILE of Cartesian targets (e.g. `calsvc regional grid`'s grids)")
+    start.add_argument("--poses", type=Path, help="CSV of joint targets q1..qN [,set][,region] (with --plan file); "
+                       "of Cartesian targets x,y,z[,qx,qy,qz,qw][,region] in m, base frame (with --plan cartesian)")
     start.add_argument("--count", type=int, default=100, help="poses of --plan random")
     start.add_argument("--validation", type=int, default=30, help="fresh random validation poses (0: none)")
     start.add_argument("--seed", type=int, default=0)
@@ -317,7 +319,7 @@ def _print_skips(info: Any, indent: str = "    ") -> None:
 # --- campaign -----------------------------------------------------------------------------------
 def start_request(args: argparse.Namespace) -> Any:
     from calsvc.bus.messages import CampaignStart
-    from calsvc.campaign.plans import CartesianPlan, Iso9283Plan, JointsPlan, MottaPlan, RandomPlan
+    from calsvc.campaign.plans import Iso9283Plan, JointsPlan, MottaPlan, RandomPlan
 
     if not 1 <= args.count <= 100000:
         raise UsageError(f"--count {args.count}: the random plan needs 1 to 100000 poses")
@@ -336,6 +338,10 @@ def start_request(args: argparse.Namespace) -> Any:
             validation = [JointsPlan(poses=sets["validation"])]
         if not calibration:
             raise UsageError(f"{args.poses}: no calibration poses")
+    elif args.plan == "cartesian":
+        if args.poses is None:
+            raise UsageError("--plan cartesian needs --poses FILE")
+        calibration = [_cartesian_plan(args.poses)]
     elif args.plan == "random":
         calibration = [RandomPlan(count=args.count, seed=args.seed)]
     else:
@@ -347,15 +353,7 @@ def start_request(args: argparse.Namespace) -> Any:
     if verify:
         verification.append(RandomPlan(count=verify, seed=args.seed + 2000))
     if targets is not None:
-        from calsvc.campaign.plans import PlanError, read_targets
-
-        try:  # read here and send the targets: the daemon may run on another machine
-            rows, regions = read_targets(targets)
-        except PlanError as exc:
-            raise UsageError(str(exc)) from None
-        if not rows:
-            raise UsageError(f"{targets}: no targets")
-        verification.append(CartesianPlan(targets=rows, regions=regions))
+        verification.append(_cartesian_plan(targets))
     if iso is not None:
         if not 1 <= iso <= 1000:
             raise UsageError(f"--iso9283 {iso}: 1 to 1000 cycles")
@@ -364,6 +362,21 @@ def start_request(args: argparse.Namespace) -> Any:
         raise UsageError("--verify, --targets and --iso9283 run after identification: drop --no-identify")
     return CampaignStart(calibration=calibration, validation=validation, seed=args.seed,
                          identify=not args.no_identify, verification=verification)
+
+
+def _cartesian_plan(path: Path) -> Any:
+    """A CSV of Cartesian targets read here and sent inline: the daemon may run on another machine."""
+    from calsvc.campaign.plans import CartesianPlan, PlanError, read_targets
+
+    try:
+        rows, regions = read_targets(path)
+    except PlanError as exc:
+        raise UsageError(str(exc)) from None
+    if not rows:
+        raise UsageError(f"{path}: no targets")
+    if len(rows) > 100000:
+        raise UsageError(f"{path}: {len(rows)} targets; at most 100000")
+    return CartesianPlan(targets=rows, regions=regions)
 
 
 def read_pose_file(path: Path) -> dict[str, list[list[float]]]:
