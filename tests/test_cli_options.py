@@ -111,7 +111,7 @@ def test_a_prismatic_joint_is_a_length(tmp_path: Path) -> None:
         read_csv(tmp_path / "mm.csv", chain=chain)
     message = str(exc.value)
     assert "prismatic joint values look like millimetres (torso_lift" in message and "positions x,y,z" in message
-    assert "revolute joint values look like degrees (turn up to 24)" in message and "torso_lift" not in \
+    assert "revolute joint values look like degrees (turn up to 24, beyond" in message and "torso_lift" not in \
         message.split("degrees")[1].split(")")[0]
     obs = read_csv(tmp_path / "mm.csv", chain=chain, units=Units("mm", "deg"))
     assert np.allclose(obs.q[:, 0], 0.35) and np.allclose(obs.q[4, 1], np.radians(24)) and np.allclose(obs.position[0],
@@ -182,3 +182,51 @@ def test_robots_json(capsys: pytest.CaptureFixture[str]) -> None:
     chain = robots.load("panda")
     assert by_name["panda"]["axes"] == 7
     assert [j["lower"] for j in by_name["panda"]["joints"]] == list(chain.lower)
+
+
+def test_pose_file_plan_in_degrees_is_refused_naming_every_joint(tmp_path: Path) -> None:
+    from calsvc.campaign.plans import FilePlan, PlanError, expand
+    from calsvc.campaign.safety import Safety
+    from tests.test_campaign import cell_config
+
+    chain = robots.load("irb2000")
+    safety = Safety.for_cell(chain, cell_config())
+    path = tmp_path / "poses.csv"
+    header = ",".join(reversed(chain.joint_names))  # by name, in any order
+    path.write_text(header + "\n0,20,30,0,40,-90\n0,10,10,0,5,45\n")
+    with pytest.raises(PlanError) as exc:
+        list(expand(FilePlan(path=str(path)), safety, "calibration"))
+    message = str(exc.value)
+    assert "look like degrees" in message and chain.joint_names[0] in message and chain.joint_names[1] in message
+    path.write_text(header + "\n0,0.2,0.3,0,0.4,-0.9\n")
+    (pose,) = list(expand(FilePlan(path=str(path)), safety, "calibration"))
+    assert np.allclose(pose.q, [-0.9, 0.4, 0, 0.3, 0.2, 0])
+
+
+def test_cell_config_marker_offsets_in_millimetres_are_named() -> None:
+    from calsvc.config import ConfigError, parse_config
+
+    cell = {"robot": {"driver": "sim"}, "instruments": [{"driver": "sim"}], "model": {"robot": "irb2000"},
+            "markers": {"smr1": [30.0, -20.0, 80.0], "smr2": [0.0, 0.0, 120.0], "tcp": [0.0, 0.0, 0.1]}}
+    with pytest.raises(ConfigError) as exc:
+        parse_config({"cells": {"a": cell}}, "calsvc.toml")
+    message = str(exc.value)
+    assert "\n" not in message and "cells.a.markers" in message and "look like millimetres" in message
+    assert "smr1 (30, -20, 80)" in message and "smr2 (0, 0, 120)" in message and "tcp" not in message
+
+
+def test_an_early_stop_that_meets_the_tolerance_is_not_a_failure(data: tuple[Path, Truth]) -> None:
+    from calsvc.core.identify import IdentifyOptions, calibrate
+
+    d, truth = data
+    cal = read_csv(d / "cal.csv", chain=truth.nominal)
+    marker = {"smr": np.array([0.03, -0.02, 0.08])}
+    full = calibrate(truth.nominal, cal, marker0=marker)
+    assert full.iterations >= 3 and not any("stopped early" in w for w in full.warnings)
+    std = np.array([p.std for p in full.parameters])
+    kept = full.identifiability.kept
+    short = calibrate(truth.nominal, cal, marker0=marker, options=IdentifyOptions(max_iterations=full.iterations - 1))
+    assert not any("stopped early" in w for w in short.warnings)
+    assert np.all(np.abs(short.x[kept] - full.x[kept]) < 0.05 * std)
+    one = calibrate(truth.nominal, cal, marker0=marker, options=IdentifyOptions(max_iterations=1))
+    assert any("stopped early: iteration limit reached" in w for w in one.warnings)

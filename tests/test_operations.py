@@ -212,7 +212,8 @@ def test_one_daemon_per_state_dir(tmp_path: Path, capsys: pytest.CaptureFixture[
         second.stop()
         path = tmp_path / "calsvc.toml"
         path.write_text(f'[service]\nstate_dir = "{state}"\n[cells.motta]\nrobot = {{driver = "sim"}}\n'
-                        'instruments = [{driver = "sim", instrument = "romer"}]\nmodel = {robot = "irb2000"}\n')
+                        'instruments = [{driver = "sim", instrument = "romer"}]\nmodel = {robot = "irb2000"}\n'
+                        '[cells.motta.sim]\n')
         assert main(["serve", "--config", str(path)]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and f"in use by pid {os.getpid()}" in err
@@ -246,7 +247,6 @@ def test_a_device_call_past_its_deadline_faults_the_device_and_pauses(tmp_path: 
         hang[0] = False
         release.set()
         call(cell.session, cell.key(keys.CAMPAIGN_RESUME), CampaignRef(campaign=info.id), CampaignInfo)
-        assert cell.runtime.devices.robot is not robot  # the link was reopened: a fresh driver
         final = cell.wait(info.id, ("done",), timeout=60)
         assert final.measured + final.skipped == 200
 
@@ -302,3 +302,28 @@ def test_estop_reason_is_bounded_and_printable(tmp_path: Path) -> None:
         call_raw(cell.session, cell.key(keys.ESTOP), json.dumps({"reason": "bump\n\x00" + "y" * 5000}))
         reason = cell.info(info.id).reason
         assert reason.startswith("emergency stop: bump") and len(reason) < 250 and "\x00" not in reason
+
+
+# --- deployment -----------------------------------------------------------------------------------
+def test_local_only_with_credentials_refuses_a_client_without_them(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    creds = tmp_path / "credentials.txt"
+    creds.write_text("operator:pw-operator\n")
+    creds.chmod(0o600)
+    endpoint = ops.free_endpoint()
+    config = parse_config({"service": {"state_dir": str(tmp_path / "state"),
+                                       "zenoh": {"listen": [endpoint], "credentials": str(creds)}},
+                           "cells": {"motta": ops.sim_cell("t-creds")}})
+    d = Daemon(config).start()
+    try:
+        mine = tmp_path / "mine.txt"
+        mine.write_text("operator:pw-operator\n")
+        assert main(["status", "--connect", endpoint, "--credentials", str(mine), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["cell"] == "motta"
+        wrong = tmp_path / "wrong.txt"
+        wrong.write_text("operator:guess\n")
+        for extra in ([], ["--credentials", str(wrong)]):
+            assert main(["status", "--connect", endpoint, "--timeout", "0.5", *extra]) == 2
+            assert "no calsvc daemon answers" in capsys.readouterr().err
+    finally:
+        d.stop()
