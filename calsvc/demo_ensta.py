@@ -128,6 +128,32 @@ def _require_plugins(cell: str) -> None:
             raise DemoError(f"the {cell} demo needs the {name} plugin: {exc}") from None
 
 
+# --- step 2 of the slides: pose selection by identifiability ---------------------------------------
+DESIGN_POOL = 400
+"""Random joint candidates drawn for the design (those with every sphere inside the envelope are the pool)."""
+
+
+def designed_poses(cell: str, n: int, seed: int) -> tuple[list[list[float]], dict[str, Any]]:
+    """``n`` calibration configurations chosen from a random pool for the D-criterion of the
+    identifiable parameters (``calsvc design``: greedy, then exchange), as the slides' step 2."""
+    from calsvc import robots
+    from calsvc.core.design import feasible, joint_candidates, regressor, select
+
+    chain = robots.load(MODELS[cell])
+    offsets = {m: np.array(xyz) for m, xyz in nominal_markers(cell).items()}
+    pool = joint_candidates(chain, DESIGN_POOL, np.random.default_rng(seed + 500))
+    box = (np.array(ENVELOPE["min"]), np.array(ENVELOPE["max"]))
+    pool = pool[feasible(chain, pool, list(offsets.values()), box=box)]
+    if len(pool) < n:
+        raise DemoError(f"pose design: only {len(pool)} of {DESIGN_POOL} candidates fit the envelope, {n} needed")
+    reg = regressor(chain, pool, offsets)
+    chosen = select(reg, n, exchange_passes=1)  # one pass: the demo stays quick
+    poses = [[float(v) for v in pool[i]] for i in chosen.chosen]
+    return poses, {"method": "D-optimal (calsvc design): greedy + one exchange pass", "pool": int(len(pool)),
+                   "parameters": len(chosen.names), "exchanges": chosen.exchanges,
+                   "O1": chosen.indices.get("O1"), "log_det": chosen.indices.get("logdet")}
+
+
 # --- the floor ------------------------------------------------------------------------------------
 def truth_model(world: Any, instrument: str, markers: list[str], full_pose: bool) -> ErrorModel:
     """The world's generating model in the calibration parameterisation: x = 0 is the truth."""
@@ -212,13 +238,13 @@ def angle_errors(poses: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
 # --- the run -------------------------------------------------------------------------------------
 def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None, validation: int = 50,
         state_dir: Path | None = None, as_json: bool = False, full_pose: bool = False,
-        repeats: int = 1, verify: int = VERIFY_TARGETS) -> dict[str, Any]:
+        repeats: int = 1, verify: int = VERIFY_TARGETS, design: bool = True) -> dict[str, Any]:
     import zenoh
 
     from calsvc.bus import keys
     from calsvc.bus.messages import CampaignInfo, CampaignResults, CampaignStart, ResultsRequest
     from calsvc.bus.rpc import RpcError, call
-    from calsvc.campaign.plans import RandomPlan
+    from calsvc.campaign.plans import JointsPlan, RandomPlan
     from calsvc.cli.service import watch
     from calsvc.config import ConfigError, ZenohConfig, parse_config
     from calsvc.daemon import Daemon
@@ -252,14 +278,21 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
         session = zenoh.open(ZenohConfig(listen=[], connect=[endpoint]).to_zenoh())
         try:
             # Fresh random configurations; their targets are the nominal model's m1 positions there.
-            request = CampaignStart(calibration=[RandomPlan(count=n_cal, seed=seed)],
+            cal_plans: list[Any] = [RandomPlan(count=n_cal, seed=seed)]
+            selection: dict[str, Any] = {"method": "random joint configurations"}
+            if design:
+                poses, selection = designed_poses(cell, n_cal, seed)
+                cal_plans = [JointsPlan(poses=poses)]
+            say(f"calibration poses: {selection['method']}"
+                + (f", {n_cal} of {selection['pool']} candidates" if design else ""))
+            request = CampaignStart(calibration=cal_plans,
                                     validation=[RandomPlan(count=validation, seed=seed + 1000)],
                                     verification=[RandomPlan(count=verify, seed=seed + 2000)],
                                     seed=seed, name=f"demo {cell}")
             try:
                 info = call(session, keys.key(cell, keys.CAMPAIGN_START), request, CampaignInfo, timeout=60.0)
                 what = "rigid-body poses" if full_pose else "poses x 7 spheres"
-                say(f"campaign {info.id}: {n_cal} random calibration + {validation} validation {what}, "
+                say(f"campaign {info.id}: {n_cal} calibration + {validation} random validation {what}, "
                     f"{verify} verification targets x nominal + compensated")
                 final = watch(session, cell, info.id, as_json=False, quiet=as_json, until_paused=True)
                 results = call(session, keys.key(cell, keys.CAMPAIGN_RESULTS),
@@ -273,6 +306,7 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
     if final.status != "done" or not final.statistics or results.report is None:
         raise DemoError(f"campaign {final.id} ended {final.status}: {final.reason}")
     details = summarise(cell, world, results, final, full_pose, read_csv, repeats)
+    details["pose_selection"] = selection
     out = uniform(cell, final, details.pop("devices"), time.perf_counter() - started, details)
     for warning in results.report.get("warnings", []):
         say(f"warning: {warning}")

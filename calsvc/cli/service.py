@@ -90,6 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     d.add_argument("--sim", action="store_true", help="motta: use the in-process sim drivers instead of the emulators")
     d.add_argument("--poses", type=int, default=None,
                    help="ENSTA cells: random calibration poses (default: as many as the slides, 90 / 98)")
+    d.add_argument("--random-poses", action="store_true",
+                   help="ENSTA cells: random calibration configurations instead of the slides' step 2, the "
+                   "identifiability-based selection (calsvc design)")
     d.add_argument("--full-pose", action="store_true",
                    help="ENSTA cells: measure the rigid body's full pose instead of the 7 spheres")
     d.add_argument("--repeats", type=int, default=1,
@@ -711,7 +714,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
     try:
         if args.cell == "motta":
-            if args.full_pose or args.poses is not None:
+            if args.full_pose or args.poses is not None or args.random_poses:
                 raise UsageError("--full-pose and --poses are options of the ENSTA cells (--cell ensta-ur10e)")
             result = run(seed=args.seed, validation=args.validation, state_dir=args.state_dir,
                          as_json=args.json, force_sim=args.sim)
@@ -722,7 +725,7 @@ def _run_demo(args: argparse.Namespace) -> int:
                 raise UsageError("--sim is an option of the motta demo; the ENSTA cells always run on emulators")
             result = demo_ensta.run(args.cell, seed=args.seed, calibration=args.poses, validation=args.validation,
                                     state_dir=args.state_dir, as_json=args.json, full_pose=args.full_pose,
-                                    repeats=args.repeats)
+                                    repeats=args.repeats, design=not args.random_poses)
     except DemoError as exc:
         print(f"calsvc demo: error: {exc}", file=sys.stderr)
         return 1
