@@ -41,14 +41,17 @@ def test_ur10e_cell_through_the_ur_and_natnet_protocols(tmp_path: Path) -> None:
     assert ours["validation"]["mean"] < 1.3 * floor["floor_fit"]["mean"]
     assert floor["floor_fit"]["mean"] > 2 * floor["expected_noise_mean"]
     assert floor["ours_vs_truth"]["mean"] < 2.0 * floor["floor_fit_vs_truth"]["mean"] + 5e-6
-    # The slides' parameter count: 18 kinematic + 6 base + 7 x 3 sphere offsets less redundancies.
-    assert ours["parameters"] == 45
+    # The slides' parameter count: 18 kinematic + 6 base + 7 x 3 sphere offsets less redundancies; on
+    # this realistic cell the level chosen by cross-validation may add joint compliances on top.
+    report = json.loads((Path(out["results"]) / "report.json").read_text())
+    assert len([p for p in report["parameters"] if not p["name"].endswith(".c")]) == 45
+    assert 45 <= ours["parameters"] <= 45 + 6
+    assert d["pose_selection"]["method"].startswith("D-optimal") and d["pose_selection"]["pool"] >= 30
     assert set(d["per_marker"]) == set(SPHERES)
     for m in SPHERES:
         assert d["per_marker"][m]["after"] < 0.02 * d["per_marker"][m]["before"]
     assert d["spheres_per_pose"]["calibration"]["max"] == 7
     assert ours["configurations"]["planned"] == 30
-    report = json.loads((Path(out["results"]) / "report.json").read_text())
     assert report["statistics"]["validation"]["after"]["mean"] == out["after"]["mean"]
     assert report["statistics"]["verification"]["after"]["mean"] == verified["mean"]
     text = demo_ensta.table(d) + comparison(out)
