@@ -142,7 +142,7 @@ def prepare(runner: Runner, cal: Calibrated) -> None:
         return
     targets = targets_of(journal, cid)
     marker = next(iter(runner.config.markers))
-    todo = [p for p in pending if p.idx in targets]
+    todo = [p for p in pending if p.idx in targets and not p.reason]  # planned-unreachable ones stay skipped
     if not todo:
         return
     q, notes = compensate(cal, runner.safety, runner.config.verify.mode, marker, [targets[p.idx] for p in todo],
