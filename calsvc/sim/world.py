@@ -238,7 +238,7 @@ class World:
         if self._gravity is not None:
             with self.lock:
                 q = q + self.config.errors.compliance * self._gravity.torques(q)
-        return q
+        return np.asarray(q, dtype=float)
 
     def temperature_rise(self) -> float:
         """K above the cold arm: a first-order warm-up driven by the time spent moving."""
@@ -273,7 +273,8 @@ class World:
     def systematic_reading(self, instrument: str, p: np.ndarray) -> np.ndarray:
         """What the instrument reports for a true position p (its frame), before random noise."""
         noise = self.instruments[instrument].noise
-        return (1.0 + noise.scale_ppm * 1e-6) * p + self._distortions[instrument](p)
+        out: np.ndarray = (1.0 + noise.scale_ppm * 1e-6) * p + self._distortions[instrument](p)
+        return out
 
     def check_names(self, instrument: str, marker: str | None = None) -> None:
         """UnknownName (a ValueError listing the world's names) for an instrument or marker it lacks."""
