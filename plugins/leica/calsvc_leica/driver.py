@@ -15,7 +15,6 @@ is reconnected and set up again. After ``retries`` such attempts it raises Devic
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -64,7 +63,7 @@ from pydantic import Field, model_validator
 
 from calsvc.errors import DeviceFault, DeviceTimeout, NotConnected, NotSupported, Unreachable
 from calsvc.plugins import DeviceInfo, InstrumentStatus, Measurement, PluginConfig, split_address
-from calsvc_leica.transport import TcpTransport, Transport
+from calsvc.transport import LinkClosed, TcpTransport, Transport
 
 UNITS = Units(LengthUnit.METER, AngleUnit.RADIAN, TemperatureUnit.CELSIUS, PressureUnit.MBAR, HumidityUnit.RH)
 
@@ -135,8 +134,8 @@ class _Link:
     def send(self, command: EmsconCommand) -> None:
         try:
             self.transport.send(encode(command))
-        except OSError as exc:
-            raise _LinkLost(f"send failed: {exc}") from exc
+        except LinkClosed as exc:
+            raise _LinkLost(str(exc)) from exc
 
     def poll(self, timeout: float) -> ServerPacket | None:
         """The next packet, or None if none arrived within timeout."""
@@ -145,12 +144,12 @@ class _Link:
             remaining = deadline - time.monotonic()
             try:
                 data = self.transport.recv(max(remaining, 0.0))
-            except TimeoutError:
+            except DeviceTimeout:
                 return None
-            except OSError as exc:
-                raise _LinkLost(f"receive failed: {exc}") from exc
-            if not data:
-                raise _LinkLost("the tracker closed the connection")
+            except LinkClosed as exc:
+                raise _LinkLost(str(exc)) from exc
+            if not data:  # nothing waiting (a zero timeout)
+                return None
             try:
                 self.queue.extend(self.decoder.feed(data))  # type: ignore[arg-type]
             except CodecError as exc:
@@ -160,8 +159,7 @@ class _Link:
         return self.queue.pop(0)
 
     def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self.transport.close()
+        self.transport.close()
 
 
 def _rms(a: float, b: float, c: float) -> float:
@@ -177,7 +175,7 @@ class LaserTracker:
                  transport_factory: Callable[[LaserTrackerConfig], Transport] | None = None) -> None:
         self.config = config
         self._factory = transport_factory or (
-            lambda c: TcpTransport(c.host, c.port, c.connect_timeout))
+            lambda c: TcpTransport.open(c.host, c.port, c.connect_timeout))
         self.info = DeviceInfo("Leica Geosystems", "laser tracker (emScon)")
         self.reflectors: list[Reflector] = []
         self.system_status: SystemStatus | None = None
@@ -235,8 +233,8 @@ class LaserTracker:
                 time.sleep(self.config.reconnect_delay)
             try:
                 self._link = _Link(self._factory(self.config))
-            except OSError as exc:
-                last = f"cannot connect to {self.config.host}:{self.config.port}: {exc}"
+            except (LinkClosed, DeviceTimeout) as exc:
+                last = str(exc)
                 continue
             try:
                 self._setup()

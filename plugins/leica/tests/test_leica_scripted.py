@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
@@ -36,6 +35,7 @@ from calsvc_protocols.emscon import (
 )
 
 from calsvc.errors import DeviceFault, DeviceTimeout, NotConnected, NotSupported, Unreachable
+from calsvc.testing import Connections, ScriptedTransport
 
 Step = tuple[bytes | None, bytes | None]
 
@@ -44,60 +44,19 @@ def wire(*packets: Packet) -> bytes:
     return b"".join(encode(p) for p in packets)
 
 
-class ScriptedTransport:
-    """Replays a script of (expected write, bytes then readable) pairs; a write is checked byte-exactly."""
-
-    def __init__(self, script: Sequence[Step]) -> None:
-        self.steps: deque[tuple[str, bytes]] = deque()
-        for write, read in script:
-            if write is not None:
-                self.steps.append(("w", write))
-            if read is not None:
-                self.steps.append(("r", read))
-        self.closed = False
-
-    def send(self, data: bytes) -> None:
-        assert self.steps and self.steps[0][0] == "w", f"unexpected write {data.hex()}; next: {self.peek()}"
-        expected = self.steps.popleft()[1]
-        assert data == expected, f"wrote {data.hex()}, script expects {expected.hex()}"
-
-    def recv(self, timeout: float) -> bytes:
-        if self.steps and self.steps[0][0] == "r":
-            return self.steps.popleft()[1]
-        time.sleep(min(timeout, 0.002))
-        raise TimeoutError
-
-    def peek(self) -> str:
-        return f"{self.steps[0][0]} {self.steps[0][1].hex()}" if self.steps else "end of script"
-
-    def close(self) -> None:
-        self.closed = True
-
-
-class Closing(ScriptedTransport):
+def Closing(script: Sequence[Step]) -> ScriptedTransport:  # noqa: N802
     """A script that ends with the tracker closing the connection."""
-
-    def recv(self, timeout: float) -> bytes:
-        if not self.steps:
-            return b""
-        return super().recv(timeout)
+    return ScriptedTransport(script, closes=True)
 
 
 @contextmanager
 def expected_protocol(*scripts: ScriptedTransport, **config: object) -> Iterator[LaserTracker]:
     """A LaserTracker whose successive connections replay ``scripts``; all must be consumed."""
-    pending = list(scripts)
-
-    def factory(_: object) -> ScriptedTransport:
-        assert pending, "the driver opened one connection more than scripted"
-        return pending.pop(0)
-
+    connections = Connections(*scripts)
     options = {"host": "tracker", "relock_wait": 0.05, "reconnect_delay": 0.0, "timeout": 1.0} | config
-    tracker = LaserTracker(LaserTracker.Config(**options), transport_factory=factory)  # type: ignore[arg-type]
+    tracker = LaserTracker(LaserTracker.Config(**options), transport_factory=connections)  # type: ignore[arg-type]
     yield tracker
-    assert not pending, f"{len(pending)} scripted connections were never opened"
-    for script in scripts:
-        assert not script.steps, f"unconsumed script: {script.peek()}"
+    connections.check_consumed()
 
 
 def ok(command: int) -> bytes:
