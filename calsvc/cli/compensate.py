@@ -14,6 +14,7 @@ import dataclasses
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -74,10 +75,11 @@ def parse_vector(text: str, n: int, option: str) -> np.ndarray:
     return np.array(values)
 
 
-def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str, ...] = ()) -> tuple[
-        list[str], dict[str, Any]]:
-    """Header and columns of a CSV: numeric columns as float arrays (finite), text columns as lists of
-    stripped strings. Blank lines are skipped; every problem names the file, line and column."""
+def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str, ...] = (),
+                       numeric: Callable[[str], bool] | None = None) -> tuple[list[str], dict[str, Any]]:
+    """Header and columns of a CSV: numeric columns as float arrays (finite), text columns (and, given
+    ``numeric``, every column it rejects) as lists of stripped strings. Blank lines are skipped;
+    every problem names the file, line and column."""
     try:
         lines = path.read_text().splitlines()
     except OSError as exc:
@@ -105,7 +107,7 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
     columns: dict[str, Any] = {}
     for k, col in enumerate(head):
         cells = [row[k].strip() for row in body]
-        if col in text_columns:
+        if col in text_columns or (numeric is not None and not numeric(col)):
             columns[col] = cells
             continue
         try:
@@ -238,9 +240,13 @@ def run_compensate(args: argparse.Namespace) -> int:
         controller_tcp = se3.transform(model.tool[:3, :3], parse_vector(args.controller_tcp, 3, "--controller-tcp"))
         model = dataclasses.replace(model, nominal_tool=controller_tcp)
     chain = model.calibrated
-    head, cols = read_numeric_table(args.targets, ["x", "y", "z"], text_columns=("id",))
-    count = len(cols["x"])
     quat_cols = ["qx", "qy", "qz", "qw"]
+
+    def is_numeric(col: str) -> bool:
+        return col in ("x", "y", "z", *quat_cols, *chain.joint_names) or (col[:1] == "q" and col[1:].isdigit())
+
+    head, cols = read_numeric_table(args.targets, ["x", "y", "z"], text_columns=("id",), numeric=is_numeric)
+    count = len(cols["x"])
     full = all(c in head for c in quat_cols)
     if any(c in head for c in quat_cols) and not full:
         raise InputError(f"{args.targets}:1: orientations need all of qx,qy,qz,qw")
