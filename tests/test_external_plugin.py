@@ -13,6 +13,7 @@ import site
 import subprocess
 import sys
 import sysconfig
+import time
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -156,3 +157,53 @@ def test_a_broken_plugin_is_reported_with_its_reason_and_the_others_still_load()
 def test_an_unknown_plugin_name_lists_what_is_installed() -> None:
     with pytest.raises(PluginLoadError, match="csv-replay"):
         Registry().get("instrument", "no-such-instrument")
+
+
+def test_a_campaign_drives_the_example_robot_through_its_emulator(tmp_path: Path) -> None:
+    import socket
+
+    from calsvc.bus import keys
+    from calsvc.bus.messages import CampaignInfo, CampaignRef, CampaignStart
+    from calsvc.bus.rpc import call
+    from calsvc.campaign.plans import RandomPlan
+    from calsvc.config import parse_config
+    from calsvc.daemon import Daemon
+    from calsvc.sim import worlds
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    cell = {"robot": {"driver": "ascii-arm", "host": "${emulator:ascii-arm}", "robot": "irb120", "timeout": 0.5},
+            "instruments": [{"driver": "sim"}], "model": {"robot": "irb120"},
+            "markers": {"smr1": [0.02, 0.0, 0.06]}, "measure": {"repeats": 1},
+            "sim": {"preset": "irb120", "seed": 3, "emulators": {"ascii-arm": {"port": 0}}}}
+    reg = Registry()
+    config = parse_config({"service": {"state_dir": str(tmp_path), "zenoh": {"listen": [endpoint]}},
+                           "cells": {"arm": cell}}, reg=reg)
+    daemon = Daemon(config, reg).start()
+    try:
+        assert daemon.cells["arm"].state() == ("idle", ""), daemon.cells["arm"].error
+        import zenoh
+
+        from calsvc.config import ZenohConfig
+
+        session = zenoh.open(ZenohConfig(listen=[], connect=[endpoint]).to_zenoh())
+        try:
+            request = CampaignStart(calibration=[RandomPlan(count=30, seed=4)], validation=[RandomPlan(count=10, seed=5)])
+            info = call(session, keys.key("arm", keys.CAMPAIGN_START), request, CampaignInfo, timeout=30)
+            deadline = time.monotonic() + 120
+            while info.status not in ("done", "failed", "aborted"):
+                assert time.monotonic() < deadline, info
+                time.sleep(0.1)
+                info = call(session, keys.key("arm", keys.CAMPAIGN_STATUS), CampaignRef(campaign=info.id),
+                            CampaignInfo)
+        finally:
+            session.close()
+        assert info.status == "done", info.reason
+        assert info.measured >= 30 and info.statistics is not None
+        validation = info.statistics["validation"]
+        # every pose went over the ascii-arm's TCP lines; the calibration reaches the tracker's noise
+        assert validation["after"].mean < 0.1e-3 < validation["before"].mean
+    finally:
+        daemon.stop()
+        worlds.remove("arm")
