@@ -172,7 +172,8 @@ def run(seed: int = 1, validation: int = 50, state_dir: Path | None = None, as_j
         say(f"daemon on {endpoint}, state in {state}")
         session = zenoh.open(ZenohConfig(listen=[], connect=[endpoint]).to_zenoh())
         try:
-            verification: list[Any] = [RandomPlan(count=VERIFY_TARGETS, seed=seed + 2000, space="cartesian", regions="motta")]
+            verification: list[Any] = [RandomPlan(count=VERIFY_TARGETS, seed=seed + 2000, space="cartesian",
+                                                  regions="motta")]
             request = CampaignStart(calibration=[MottaPlan()],
                                     validation=[RandomPlan(count=validation, seed=seed + 1000)] if validation else [],
                                     verification=verification, seed=seed, name="demo")

@@ -412,8 +412,10 @@ class CellRuntime:
 
 def _ik_poses(spec: Any) -> int:
     """How many poses of a plan spec are solved by IK (the slow part of expanding a plan)."""
-    from calsvc.campaign.plans import GridPlan, MottaPlan, RandomPlan
+    from calsvc.campaign.plans import CartesianPlan, GridPlan, MottaPlan, RandomPlan
 
+    if isinstance(spec, CartesianPlan):
+        return len(spec.targets or [])  # a file of targets is bounded by the expansion deadline
     if isinstance(spec, MottaPlan):
         return 3 * 27 + 2 * 9
     if isinstance(spec, GridPlan):

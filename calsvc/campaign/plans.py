@@ -93,9 +93,10 @@ class CartesianPlan(_Spec):
     kind: Literal["cartesian"] = "cartesian"
     targets: list[list[float]] | None = Field(default=None, max_length=100000,
                                               description="rows x,y,z or x,y,z,qx,qy,qz,qw")
-    regions: list[str] | None = Field(default=None, description="a region label per inline target")
-    path: str | None = None
-    seed: int = 0
+    regions: list[Annotated[str, Field(max_length=100)]] | None = Field(
+        default=None, description="a region label per inline target")
+    path: str | None = Field(default=None, max_length=4096, pattern=r"^[^\x00]*$")
+    seed: Seed = 0
 
     @model_validator(mode="after")
     def _one_source(self) -> CartesianPlan:
@@ -124,7 +125,7 @@ class Iso9283Plan(_Spec):
     cycles: int = Field(default=30, ge=1, le=1000)
     multidirectional: bool = False
     approach: float = Field(default=0.05, gt=0, le=0.5)
-    seed: int = 0
+    seed: Seed = 0
 
 
 class RandomPlan(_Spec):
