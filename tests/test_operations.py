@@ -326,3 +326,23 @@ def test_local_only_with_credentials_refuses_a_client_without_them(tmp_path: Pat
             assert "no calsvc daemon answers" in capsys.readouterr().err
     finally:
         d.stop()
+
+
+# --- errors and output ----------------------------------------------------------------------------
+def test_skip_reasons_show_in_list_status_summary_and_the_report(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from calsvc.campaign.plans import JointsPlan
+
+    beyond = [0.0, 0.2, 2.0, 0.0, 0.5, 0.0]  # joint 3 beyond its limit: skipped, never sent
+    with ops.sim_daemon(tmp_path / "state") as cell:
+        request = CampaignStart(calibration=[RandomPlan(count=40, seed=4), JointsPlan(poses=[beyond])],
+                                validation=[RandomPlan(count=10, seed=5)], seed=4)
+        info = call(cell.session, cell.key(keys.CAMPAIGN_START), request, CampaignInfo, timeout=60)
+        final = cell.wait(info.id, ("done", "failed"), timeout=120)
+        assert final.status == "done", final.reason
+        assert final.skipped >= 1 and any("joint limits" in r for r in final.skip_reasons), final.skip_reasons
+        assert main(["campaign", "list", "--connect", cell.endpoint]) == 0
+        out = capsys.readouterr().out
+        assert any(line.strip().startswith("skipped 1: ") and "joint limits" in line for line in out.splitlines()), out
+        report = json.loads((Path(str(final.result_dir)) / "report.json").read_text())
+        assert sum(report["skipped"].values()) == final.skipped  # the HTML report lists them from here

@@ -656,6 +656,9 @@ def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety
                              "model_file": "model.json"}
     if selection is not None:
         extra["model_selection"] = selection.report()
+    skipped = journal.skip_reasons(campaign, limit=50)
+    if skipped:  # shown by the report: why poses of the plan were not measured
+        extra["skipped"] = skipped
     write_result_dir(result, source_urdf, out, extra=extra, observations=(cal, val),
                      regions={"calibration": labels, "validation": labels},
                      files=model_files(result, chosen, safety.nominal.name, gravity))

@@ -163,6 +163,9 @@ def render_report(data: ResultData, out: Path | str,
     body += [f"<p class='warn'>warning: {html.escape(w)}</p>" for w in report.get("warnings", [])]
     body += [f"<p class='note'>note: {html.escape(n)}</p>" for n in data.notes]
     body += ["<h2>Accuracy</h2>", statistics_table(report), figures.get("summary", "")]
+    if report.get("skipped"):  # a daemon campaign: the poses of its plan that were not measured, and why
+        body += ["<h3>Skipped poses</h3>", _table(["reason", "poses"], [
+            [html.escape(str(reason)), str(int(n))] for reason, n in report["skipped"].items()])]
     for slug in ("histograms", "per-pose", "workspace"):
         body.append(figures.get(slug, ""))
     body.append(model_level_section(report))
