@@ -362,7 +362,7 @@ def test_cli_client_commands(daemon: Any, tmp_path: Path, capsys: pytest.Capture
 
     assert read_csv(files["calibration"], 6).n_poses + read_csv(files["validation"], 6).n_poses == \
         listing[-1]["measured"]
-    assert main(["campaign", "abort", *base]) == 1  # nothing is running: a clear error, exit 1
+    assert main(["campaign", "abort", *base]) == 2  # nothing is running: the daemon's not_found, exit 2
     assert "no running campaign" in capsys.readouterr().err
     assert main(["status", "--connect", free_endpoint(), "--timeout", "0.5"]) == 2
     assert "no calsvc daemon answers" in capsys.readouterr().err

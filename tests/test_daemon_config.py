@@ -69,13 +69,23 @@ def test_relative_paths_are_relative_to_the_file(tmp_path: Path) -> None:
     (tmp_path / "cell" / "robot.urdf").write_text(chain_to_urdf(robots.load("irb120")))
     path = tmp_path / "calsvc.toml"
     path.write_text('[service]\nstate_dir = "state"\n[cells.c]\nrobot = {driver = "sim"}\n'
-                    'instruments = [{driver = "sim"}]\nmodel = {urdf = "cell/robot.urdf", tip = "tool0"}\n'
+                    'instruments = [{driver = "sim", instrument = "at960"}]\n'
+                    'model = {urdf = "cell/robot.urdf", tip = "tool0"}\n'
                     "[cells.c.safety.joint_limits_deg]\n1 = [-90, 90]\n[cells.c.sim]\npreset = \"irb120\"\n")
     config = load_config(path)
     assert config.service.state_dir == tmp_path / "state"
     assert config.cells["c"].model.urdf == tmp_path / "cell" / "robot.urdf"
     with pytest.raises(ConfigError, match=r"nope.toml: cannot read the configuration"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_a_sim_instrument_without_instrument_is_refused_at_load(tmp_path: Path) -> None:
+    """Issue 16: it was a KeyError: 'default' in the daemon log when a campaign started."""
+    path = tmp_path / "calsvc.toml"
+    path.write_text('[cells.c]\nrobot = {driver = "sim"}\ninstruments = [{driver = "sim"}]\n'
+                    'model = {robot = "irb120"}\n[cells.c.sim]\npreset = "irb120"\n')
+    with pytest.raises(ConfigError, match=r"calsvc.toml: cells.c.instruments\[0\].instrument: missing .* at960"):
+        load_config(path)
 
 
 def test_client_zenoh_config_errors_are_one_line(tmp_path: Path) -> None:

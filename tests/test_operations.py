@@ -212,7 +212,8 @@ def test_one_daemon_per_state_dir(tmp_path: Path, capsys: pytest.CaptureFixture[
         second.stop()
         path = tmp_path / "calsvc.toml"
         path.write_text(f'[service]\nstate_dir = "{state}"\n[cells.motta]\nrobot = {{driver = "sim"}}\n'
-                        'instruments = [{driver = "sim", instrument = "romer"}]\nmodel = {robot = "irb2000"}\n')
+                        'instruments = [{driver = "sim", instrument = "romer"}]\nmodel = {robot = "irb2000"}\n'
+                        '[cells.motta.sim]\npreset = "motta"\n')
         assert main(["serve", "--config", str(path)]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and f"in use by pid {os.getpid()}" in err
