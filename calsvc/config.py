@@ -159,7 +159,12 @@ class SimConfig(_Model):
         'refer to one\'s address as "${emulator:NAME}"')
     deterministic_noise: bool = Field(
         default=True, description="reseed the world's noise per (campaign seed, pose, repeat) so that a "
-        "resumed campaign measures exactly what an uninterrupted one would")
+        "resumed campaign measures what an uninterrupted one would (exactly so with idealised = true: the "
+        "world's motion history, thermal warm-up and backlash, restarts with the daemon's process)")
+    idealised: bool = Field(
+        default=False, description="only the preset's geometric errors and instrument noise, none of its "
+        "motion-history or unmodelled terms (calsvc.sim.cells.idealised): for tests that need a restarted "
+        "world to be the same world")
     instruments: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="instruments placed in the world besides the preset's (or replacing "
         "one of its names): NAME -> {pose = {xyz, rpy}, noise = {kind, sigma, per_metre, angular_sigma, "
@@ -175,6 +180,10 @@ class SimConfig(_Model):
         config = preset(self.preset, seed=self.seed, time_scale=self.time_scale)
         for name, spec in self.instruments.items():
             config.instruments[name] = InstrumentSpec.model_validate(spec)
+        if self.idealised:
+            from calsvc.sim.cells import idealised
+
+            config = idealised(config)
         return config
 
 

@@ -214,7 +214,10 @@ def write_config(path: Path, state: Path, endpoint: str) -> Path:
              'instruments = [{driver = "romer", port = "${emulator:romer}"}]',
              'model = {robot = "irb2000"}', "markers = {tcp = [0.0, 0.0, 0.05]}",
              "measure = {repeats = 2, settle_delay = 0.02}", "auto_resume = true",
-             '[cells.motta.sim]\npreset = "motta"\nseed = 4\n[cells.motta.sim.emulators]\n"abb-s3" = {}\nromer = {}\n']
+             # idealised: a restarted daemon restarts the in-process world too, and the realistic preset's
+             # motion history (thermal warm-up, backlash) would then differ from an uninterrupted run's.
+             '[cells.motta.sim]\npreset = "motta"\nseed = 4\nidealised = true\n'
+             '[cells.motta.sim.emulators]\n"abb-s3" = {}\nromer = {}\n']
     path.write_text("\n".join(lines))
     return path
 
