@@ -382,7 +382,7 @@ def test_example_config_validates_and_schemas_are_current(tmp_path: Path) -> Non
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     for path in write_schemas(tmp_path):
         committed = REPO / "docs" / "schemas" / path.name
-        assert committed.read_text() == path.read_text(), f"run `calsvc schema`: {path.name} is stale"
+        assert committed.read_text() == path.read_text(), f"run `calsvc schema --out docs/schemas`: {path.name} is stale"
 
 
 def test_serial_device_fault_pauses_with_the_reason_then_resume_completes(tmp_path: Path) -> None:
