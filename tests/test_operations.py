@@ -347,3 +347,18 @@ def test_skip_reasons_show_in_list_status_summary_and_the_report(tmp_path: Path,
         assert any(line.strip().startswith("skipped 1: ") and "joint limits" in line for line in out.splitlines()), out
         report = json.loads((Path(str(final.result_dir)) / "report.json").read_text())
         assert sum(report["skipped"].values()) == final.skipped  # the HTML report lists them from here
+
+
+def test_a_damaged_row_is_found_when_the_campaign_is_taken_back_before_anything_moves(tmp_path: Path) -> None:
+    state = tmp_path / "state"
+    with ops.sim_daemon(state) as cell:
+        info = cell.start(600)
+        cell.wait_moves(5, timeout=30)
+    db = sqlite3.connect(state / "journal.sqlite")
+    db.execute("UPDATE observations SET y = y + 1e-9 WHERE pose = (SELECT MIN(pose) FROM observations)")
+    db.commit()
+    db.close()
+    with ops.sim_daemon(state) as cell:
+        failed = cell.wait(info.id, ("failed",), timeout=30)
+        assert "checksum" in failed.reason and "pose 0" in failed.reason, failed.reason
+        assert cell.moves[0] == 0
