@@ -217,7 +217,10 @@ def write_config(path: Path, state: Path, endpoint: str) -> Path:
              'instruments = [{driver = "romer", port = "${emulator:romer}"}]',
              'model = {robot = "irb2000"}', "markers = {tcp = [0.0, 0.0, 0.05]}",
              "measure = {repeats = 2, settle_delay = 0.02}", "auto_resume = true",
-             '[cells.motta.sim]\npreset = "motta"\nseed = 4\n[cells.motta.sim.emulators]\n"abb-s3" = {}\nromer = {}\n']
+             # idealised: a restarted daemon restarts the in-process world too, and the realistic preset's
+             # motion history (thermal warm-up, backlash) would then differ from an uninterrupted run's.
+             '[cells.motta.sim]\npreset = "motta"\nseed = 4\nidealised = true\n'
+             '[cells.motta.sim.emulators]\n"abb-s3" = {}\nromer = {}\n']
     path.write_text("\n".join(lines))
     return path
 
@@ -378,7 +381,7 @@ def test_cli_client_commands(daemon: Any, tmp_path: Path, capsys: pytest.Capture
 
     assert read_csv(files["calibration"], 6).n_poses + read_csv(files["validation"], 6).n_poses == \
         listing[-1]["measured"]
-    assert main(["campaign", "abort", *base]) == 1  # nothing is running: a clear error, exit 1
+    assert main(["campaign", "abort", *base]) == 2  # nothing is running: the daemon's not_found, exit 2
     assert "no running campaign" in capsys.readouterr().err
     assert main(["status", "--connect", free_endpoint(), "--timeout", "0.5"]) == 2
     assert "no calsvc daemon answers" in capsys.readouterr().err
@@ -395,7 +398,7 @@ def test_example_config_validates_and_schemas_are_current(tmp_path: Path) -> Non
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     for path in write_schemas(tmp_path):
         committed = REPO / "docs" / "schemas" / path.name
-        assert committed.read_text() == path.read_text(), f"run `calsvc schema`: {path.name} is stale"
+        assert committed.read_text() == path.read_text(), f"run `calsvc schema --out docs/schemas`: {path.name} is stale"
 
 
 def test_serial_device_fault_pauses_with_the_reason_then_resume_completes(tmp_path: Path) -> None:
