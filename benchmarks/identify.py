@@ -195,6 +195,8 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="50 and 200 poses, irb2000 only, fewer repeats")
     ap.add_argument("--large", action="store_true", help="add the 100,000-pose row (about 1 GB, minutes)")
     ap.add_argument("--no-figaroh", action="store_true")
+    ap.add_argument("--poses", help="comma-separated pose counts instead of the default rows")
+    ap.add_argument("--robots", help="comma-separated bundled robots instead of the default three")
     args = ap.parse_args()
     peer = None
     if not args.no_figaroh:
@@ -203,7 +205,11 @@ def main() -> int:
         except ImportError as exc:
             print(f"(FIGAROH not available: {exc}; install with pip install -e .[bench])")
     counts = [50, 200] if args.quick else [50, 200, 1000]
-    names = ("irb2000",) if args.quick else ("irb2000", "ur10e", "kr240_r2900")
+    names: tuple[str, ...] = ("irb2000",) if args.quick else ("irb2000", "ur10e", "kr240_r2900")
+    if args.poses:
+        counts = [int(v) for v in args.poses.split(",")]
+    if args.robots:
+        names = tuple(args.robots.split(","))
     repeats = 2 if args.quick else 3
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)

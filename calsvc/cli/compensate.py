@@ -105,13 +105,14 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
         raise InputError(f"{path}: no rows after the header")
     columns: dict[str, Any] = {}
     for k, col in enumerate(head):
-        cells = [row[k].strip() for row in body]
+        cells = [row[k] for row in body]
         if col in text_columns or (numeric is not None and not numeric(col)):
-            columns[col] = cells
+            columns[col] = [c.strip() for c in cells]
             continue
         try:
-            values = np.array(cells, dtype=float)
+            values = np.fromiter(map(float, cells), dtype=float, count=len(cells))
         except ValueError:
+            cells = [c.strip() for c in cells]
             values = np.array([_number(c) for c in cells])
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
@@ -320,15 +321,23 @@ def run_compensate(args: argparse.Namespace) -> int:
 
 def write_targets(path: Path, ids: list[str], q: np.ndarray, targets: np.ndarray, residual: np.ndarray,
                   converged: np.ndarray) -> None:
+    """The output CSV, one formatted line per target; numbers with 12 significant digits (1e-11 rad,
+    1e-12 m: far below any controller's resolution, as in the URDFs calsvc writes)."""
+    import io
+
     from calsvc.core import se3
 
     full = targets.ndim == 3
     xyz = targets[:, :3, 3] if full else targets
     parts = [q, xyz] + ([se3.matrix_to_quat(targets[:, :3, :3])] if full else []) + [residual[:, None]]
     numbers = np.hstack(parts).tolist()
-    flags = ["1" if c else "0" for c in converged]
+    header = ["id", *[f"q{i + 1}" for i in range(q.shape[1])], "x", "y", "z",
+              *(["qx", "qy", "qz", "qw"] if full else []), "residual", "converged"]
+    quoted = io.StringIO()
+    csv.writer(quoted, lineterminator="\n").writerows([[i] for i in ids])  # ids with commas or quotes
+    fields = quoted.getvalue().split("\n")
+    fmt = "%s," + ",".join(["%.12g"] * len(numbers[0])) + ",%d\r\n" if numbers else ""
     with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["id", *[f"q{i + 1}" for i in range(q.shape[1])], "x", "y", "z",
-                    *(["qx", "qy", "qz", "qw"] if full else []), "residual", "converged"])
-        w.writerows([ident, *map(repr, row), flag] for ident, row, flag in zip(ids, numbers, flags, strict=True))
+        fh.write(",".join(header) + "\r\n")
+        fh.write("".join(fmt % (ident, *row, bool(ok)) for ident, row, ok in zip(fields, numbers, converged,
+                                                                                   strict=False)))
