@@ -186,9 +186,9 @@ class ErrorModel:
         return self._residual(poses, obs, angular_weight), self._stack_jacobian(poses, jac, obs, angular_weight)
 
     def _stack_jacobian(self, poses: Array, jac: Array, obs: Observations, angular_weight: float) -> Array:
-        # jac: (R, 6, n) with rows (dp, dw_world) per observation.
+        # jac: (R, 6, n) with rows (dp, dw_world) per observation ((R, 3, n) for position-only models).
         if obs.quaternion is None or angular_weight == 0.0:
-            flat: Array = jac[:, :3, :].reshape(-1, self.size)
+            flat: Array = (jac if jac.shape[1] == 3 else jac[:, :3, :]).reshape(-1, self.size)
             return flat
         rm = se3.quat_to_matrix(obs.quaternion)
         er = se3.log3(np.swapaxes(rm, -1, -2) @ poses[:, :3, :3])
@@ -238,9 +238,10 @@ class ErrorModel:
             poses[sel] = tip[sel] @ self.marker_pose(x, m)
         if not jacobian:
             return poses, np.empty(0)
-        jac = np.zeros((rows, 6, self.size))
-        p = poses[:, :3, 3]
         full = self.full_pose
+        # Position-only models need only the 3 position rows: half the memory of (R, 6, n).
+        jac = np.zeros((rows, 6 if full else 3, self.size))
+        p = poses[:, :3, 3]
         jac[:, :, :6] = _twist_effect(np.broadcast_to(base, (rows, 4, 4)), p, se3.right_jacobian_se3(x[:6]), full)
         for j in range(chain.dof if joints else 0):
             block = self.blocks[j]
@@ -260,7 +261,8 @@ class ErrorModel:
 
 
 def _twist_effect(frames: Array, points: Array, effect: Array, full: bool) -> Array:
-    """d(point, world rotation)/d(params) for local twists ``effect @ params`` at ``frames``: (R, 6, k).
+    """d(point, world rotation)/d(params) for local twists ``effect @ params`` at ``frames``: (R, 6, k)
+    (the point rows only, (R, 3, k), unless ``full``).
 
     A local twist (v, w) at a frame (R, t) moves a point p by R v + (R w) x (p - t) and turns the
     world frame by R w.
@@ -269,7 +271,7 @@ def _twist_effect(frames: Array, points: Array, effect: Array, full: bool) -> Ar
     turn = r @ effect[3:]
     lx, ly, lz = (points - frames[:, :3, 3]).T[:, :, None]
     tx, ty, tz = turn[:, 0], turn[:, 1], turn[:, 2]
-    out = np.zeros((frames.shape[0], 6, effect.shape[1]))
+    out = np.zeros((frames.shape[0], 6 if full else 3, effect.shape[1]))
     out[:, :3] = r @ effect[:3]
     # + turn x lever, written out: np.cross on these small stacked arrays costs more than the rest.
     out[:, 0] += ty * lz - tz * ly

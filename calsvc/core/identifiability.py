@@ -42,6 +42,10 @@ class Identifiability:
         return len(self.kept)
 
 
+_CHUNK = 8192
+"""Rows per block of the blocked QR in :func:`analyse`."""
+
+
 def column_scale(jac: Array) -> Array:
     norms = np.linalg.norm(jac, axis=0)
     result: Array = np.where(norms > 0, norms, 1.0)
@@ -53,18 +57,23 @@ def analyse(
 ) -> Identifiability:
     """Choose a maximal well-determined parameter subset of ``jac``'s columns (restricted to candidates)."""
     cand = list(range(jac.shape[1])) if candidates is None else list(candidates)
-    sub = jac[:, cand]
-    norms = np.linalg.norm(sub, axis=0)
+    norms = np.sqrt(np.einsum("ij,ij->j", jac[:, cand], jac[:, cand])) if jac.shape[0] <= _CHUNK else \
+        np.sqrt(sum(np.einsum("ij,ij->j", jac[b:b + _CHUNK, cand], jac[b:b + _CHUNK, cand])
+                    for b in range(0, jac.shape[0], _CHUNK)))
     zero = norms <= 1e-12 * max(float(norms.max(initial=0.0)), 1e-300)
-    scaled = sub / np.where(norms > 0, norms, 1.0)
     # A tiny priority bias breaks exact ties in favour of earlier columns.
     bias = 1.0 + 1e-7 * (len(cand) - np.arange(len(cand))) / max(len(cand), 1)
-    scaled = scaled * bias
-    scaled[:, zero] = 0.0
-    if scaled.shape[0] > 2 * scaled.shape[1]:
+    factor = np.where(zero, 0.0, bias / np.where(norms > 0, norms, 1.0))
+    if jac.shape[0] > 2 * len(cand):
         # Column pivoting sees only column norms after orthogonal updates: the small R factor of
         # an unpivoted QR has the same ones, and is much cheaper to pivot than the tall matrix.
-        scaled = np.asarray(np.linalg.qr(scaled, mode="r"), dtype=float)
+        # Built block by block (R of [R; next rows]), so a large data set is never copied whole.
+        scaled = np.zeros((0, len(cand)))
+        for b in range(0, jac.shape[0], _CHUNK):
+            block = np.vstack([scaled, jac[b:b + _CHUNK, cand] * factor])
+            scaled = np.asarray(np.linalg.qr(block, mode="r"), dtype=float)
+    else:
+        scaled = jac[:, cand] * factor
     _, r, perm = scipy.linalg.qr(scaled, mode="economic", pivoting=True)
     diag = np.abs(np.diag(r))
     rank = int(np.sum(diag > tol * diag[0])) if diag.size and diag[0] > 0 else 0

@@ -193,12 +193,14 @@ class _Problem:
             x = self.full(z)
             xkey = x.tobytes() + bytes([self.joints])
             if xkey not in self.shared:
-                if len(self.shared) > 4:
-                    self.shared.clear()
+                # One entry: a large data set's Jacobian is hundreds of MB; the probe and the fit
+                # that starts at the same point share it, later points need their own anyway.
+                self.shared.clear()
                 self.shared[xkey] = self.model.residuals_and_jacobian(x, self.obs, self.angular, joints=self.joints)
             r, j = self.shared[xkey]
             self._r = r * self.weights
-            self._j = j[:, self.active] * self.weights[:, None]
+            self._j = j[:, self.active]  # a copy, weighted in place
+            self._j *= self.weights[:, None]
             self._key = self._rkey = key
         return self._j
 
@@ -232,9 +234,9 @@ def _levenberg_marquardt(problem: _Problem, z: Array, max_iterations: int) -> Fi
     for iteration in range(1, max_iterations + 1):
         scale = np.linalg.norm(jac, axis=0)
         scale = np.where(scale > 0, scale, 1.0)
-        js = jac / scale
-        a = js.T @ js
-        g = js.T @ r
+        # The normal equations of the unit-norm columns, without a scaled copy of the Jacobian.
+        a = (jac.T @ jac) / np.outer(scale, scale)
+        g = (jac.T @ r) / scale
         step = np.linalg.solve(a + lam * np.eye(len(g)), -g)
         predicted = float(step @ (lam * step - g))
         if predicted <= 1e-12 * cost:  # the model promises nothing more: at the minimum
@@ -261,9 +263,8 @@ def _levenberg_marquardt(problem: _Problem, z: Array, max_iterations: int) -> Fi
     # 1e-3 (the parameters would move by a few hundredths of their standard errors) has converged.
     scale = np.linalg.norm(jac, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
-    js = jac / scale
-    g = js.T @ r
-    remaining = float(-g @ np.linalg.lstsq(js.T @ js, -g, rcond=None)[0])
+    g = (jac.T @ r) / scale
+    remaining = float(-g @ np.linalg.lstsq((jac.T @ jac) / np.outer(scale, scale), -g, rcond=None)[0])
     if remaining <= max(1e-3, 1e-9 * cost):
         return Fit(problem.full(z), max_iterations, 0.5 * cost, True, "converged (within tolerance at the limit)")
     return Fit(problem.full(z), max_iterations, 0.5 * cost, False, "iteration limit reached")
@@ -370,10 +371,12 @@ def calibrate(
         local = analyse(frame_probe.jacobian(x0[frame_candidates]), [model.names[i] for i in frame_candidates],
                         opts.tol)
         frame_kept = [frame_candidates[i] for i in local.kept]
+        del frame_probe  # its Jacobian copies
     before = _solve(_Problem(model, obs, frame_kept, x0, opts), opts)
     shared: dict[bytes, tuple[Array, Array]] = {}
     probe = _Problem(model, obs, list(range(model.size)), before.x, opts, shared)
     ident = analyse(probe.jacobian(before.x), model.names, opts.tol, candidates)
+    del probe  # its weighted copy of the full Jacobian
     warnings: list[str] = []
     if opts.check_data:
         needed = structural_rank(model, candidates, opts.tol, before.x)
@@ -409,11 +412,11 @@ def calibrate(
     reduced = float(r @ r / dof)
     norms = np.linalg.norm(jac, axis=0)
     scale = np.where(norms > 0, norms, 1.0)
-    js = jac / scale
+    normal = (jac.T @ jac) / np.outer(scale, scale)
     try:
-        cov_s = np.linalg.inv(js.T @ js)
+        cov_s = np.linalg.inv(normal)
     except np.linalg.LinAlgError:
-        cov_s = np.linalg.pinv(js.T @ js)
+        cov_s = np.linalg.pinv(normal)
     cov = cov_s / np.outer(scale, scale) * reduced
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     kinds = model.kinds()
