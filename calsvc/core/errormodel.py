@@ -24,7 +24,7 @@ from typing import ClassVar
 import numpy as np
 
 from calsvc.core import se3
-from calsvc.core.chain import SerialChain
+from calsvc.core.chain import Joint, SerialChain
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
 
@@ -226,16 +226,16 @@ class ErrorModel:
         joint_jr: list[Array] = []
         for j, joint in enumerate(chain.joints):
             twist, q0 = self.joint_twist(x, j)
-            t = t @ (joint.placement @ se3.exp6(twist))
+            t = _times(t, joint.placement @ se3.exp6(twist))
             joint_frames.append(t)
             if jacobian:
                 joint_jr.append(se3.right_jacobian_se3(twist))
-            t = t @ joint.motion(q[:, j] + q0)
-        tip = t @ chain.tip
+            t = _times_motion(t, joint, q[:, j] + q0)
+        tip = _times(t, chain.tip)
         selections = self._selections(obs)
         poses = np.empty((rows, 4, 4))
         for m, sel in selections.items():
-            poses[sel] = tip[sel] @ self.marker_pose(x, m)
+            poses[sel] = _times(tip[sel], self.marker_pose(x, m))
         if not jacobian:
             return poses, np.empty(0)
         full = self.full_pose
@@ -260,6 +260,26 @@ class ErrorModel:
         return poses, jac
 
 
+def _times(t: Array, m: Array) -> Array:
+    """Stacked transforms (R, 4, 4) times one (4, 4): one (4R, 4) x (4, 4) product, not R small ones."""
+    out: Array = (np.ascontiguousarray(t).reshape(-1, 4) @ m).reshape(t.shape)
+    return out
+
+
+def _times_motion(t: Array, joint: Joint, angle: Array) -> Array:
+    """``t @ joint.motion(angle)`` for stacked t (R, 4, 4): Rodrigues' formula as (3R, 3) products."""
+    out = np.array(t)
+    rot = np.ascontiguousarray(t[:, :3, :3]).reshape(-1, 3)
+    if joint.kind == "revolute":
+        k, kk = joint._skews
+        s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+        n = t.shape[0]
+        out[:, :3, :3] += s * (rot @ k).reshape(n, 3, 3) + (1.0 - c) * (rot @ kk).reshape(n, 3, 3)
+    else:
+        out[:, :3, 3] += angle[:, None] * (rot @ joint.axis).reshape(-1, 3)
+    return out
+
+
 def _twist_effect(frames: Array, points: Array, effect: Array, full: bool) -> Array:
     """d(point, world rotation)/d(params) for local twists ``effect @ params`` at ``frames``: (R, 6, k)
     (the point rows only, (R, 3, k), unless ``full``).
@@ -267,12 +287,13 @@ def _twist_effect(frames: Array, points: Array, effect: Array, full: bool) -> Ar
     A local twist (v, w) at a frame (R, t) moves a point p by R v + (R w) x (p - t) and turns the
     world frame by R w.
     """
-    r = frames[:, :3, :3]
-    turn = r @ effect[3:]
+    n, k = frames.shape[0], effect.shape[1]
+    flat = np.ascontiguousarray(frames[:, :3, :3]).reshape(n * 3, 3)
+    turn = (flat @ effect[3:]).reshape(n, 3, k)
     lx, ly, lz = (points - frames[:, :3, 3]).T[:, :, None]
     tx, ty, tz = turn[:, 0], turn[:, 1], turn[:, 2]
-    out = np.zeros((frames.shape[0], 6 if full else 3, effect.shape[1]))
-    out[:, :3] = r @ effect[:3]
+    out = np.zeros((n, 6 if full else 3, k))
+    out[:, :3] = (flat @ effect[:3]).reshape(n, 3, k)
     # + turn x lever, written out: np.cross on these small stacked arrays costs more than the rest.
     out[:, 0] += ty * lz - tz * ly
     out[:, 1] += tz * lx - tx * lz

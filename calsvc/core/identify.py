@@ -281,9 +281,10 @@ def _flag_outliers(model: ErrorModel, x: Array, obs: Observations, opts: Identif
 def initial_base(chain: SerialChain, obs: Observations, marker0: Mapping[str, Array]) -> Array:
     """Instrument->base start by rigid registration of nominal marker positions onto measurements."""
     tips = chain.fk(obs.q)
-    offsets = np.array([np.asarray(marker0.get(m, np.zeros(3)), dtype=float).reshape(-1)[:3]
-                        if np.asarray(marker0.get(m, np.zeros(3))).shape != (4, 4)
-                        else np.asarray(marker0[m])[:3, 3] for m in obs.marker])
+    start = {m: (np.asarray(marker0.get(m, np.zeros(3)), dtype=float).reshape(-1)[:3]
+                 if np.asarray(marker0.get(m, np.zeros(3))).shape != (4, 4)
+                 else np.asarray(marker0[m], dtype=float)[:3, 3]) for m in obs.markers}
+    offsets = np.array([start[m] for m in obs.marker])
     nominal = np.einsum("rij,rj->ri", tips[:, :3, :3], offsets) + tips[:, :3, 3]
     return register(nominal, obs.position)
 
