@@ -24,7 +24,7 @@ from typing import ClassVar
 import numpy as np
 
 from calsvc.core import se3
-from calsvc.core.chain import SerialChain
+from calsvc.core.chain import Joint, SerialChain
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
 
@@ -205,9 +205,9 @@ class ErrorModel:
         return self._residual(poses, obs, angular_weight), self._stack_jacobian(poses, jac, obs, angular_weight)
 
     def _stack_jacobian(self, poses: Array, jac: Array, obs: Observations, angular_weight: float) -> Array:
-        # jac: (R, 6, n) with rows (dp, dw_world) per observation.
+        # jac: (R, 6, n) with rows (dp, dw_world) per observation ((R, 3, n) for position-only models).
         if obs.quaternion is None or angular_weight == 0.0:
-            flat: Array = jac[:, :3, :].reshape(-1, self.size)
+            flat: Array = (jac if jac.shape[1] == 3 else jac[:, :3, :]).reshape(-1, self.size)
             return flat
         rm = se3.quat_to_matrix(obs.quaternion)
         er = se3.log3(np.swapaxes(rm, -1, -2) @ poses[:, :3, :3])
@@ -245,21 +245,22 @@ class ErrorModel:
         joint_jr: list[Array] = []
         for j, joint in enumerate(chain.joints):
             twist, q0 = self.joint_twist(x, j)
-            t = t @ (joint.placement @ se3.exp6(twist))
+            t = _times(t, joint.placement @ se3.exp6(twist))
             joint_frames.append(t)
             if jacobian:
                 joint_jr.append(se3.right_jacobian_se3(twist))
-            t = t @ joint.motion(q[:, j] + q0)
-        tip = t @ chain.tip
+            t = _times_motion(t, joint, q[:, j] + q0)
+        tip = _times(t, chain.tip)
         selections = self._selections(obs)
         poses = np.empty((rows, 4, 4))
         for m, sel in selections.items():
-            poses[sel] = tip[sel] @ self.marker_pose(x, m)
+            poses[sel] = _times(tip[sel], self.marker_pose(x, m))
         if not jacobian:
             return poses, np.empty(0)
-        jac = np.zeros((rows, 6, self.size))
-        p = poses[:, :3, 3]
         full = self.full_pose
+        # Position-only models need only the 3 position rows: half the memory of (R, 6, n).
+        jac = np.zeros((rows, 6 if full else 3, self.size))
+        p = poses[:, :3, 3]
         jac[:, :, :6] = _twist_effect(np.broadcast_to(base, (rows, 4, 4)), p, se3.right_jacobian_se3(x[:6]), full)
         for j in range(chain.dof if joints else 0):
             block = self.blocks[j]
@@ -278,18 +279,40 @@ class ErrorModel:
         return poses, jac
 
 
+def _times(t: Array, m: Array) -> Array:
+    """Stacked transforms (R, 4, 4) times one (4, 4): one (4R, 4) x (4, 4) product, not R small ones."""
+    out: Array = (np.ascontiguousarray(t).reshape(-1, 4) @ m).reshape(t.shape)
+    return out
+
+
+def _times_motion(t: Array, joint: Joint, angle: Array) -> Array:
+    """``t @ joint.motion(angle)`` for stacked t (R, 4, 4): Rodrigues' formula as (3R, 3) products."""
+    out = np.array(t)
+    rot = np.ascontiguousarray(t[:, :3, :3]).reshape(-1, 3)
+    if joint.kind == "revolute":
+        k, kk = joint._skews
+        s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+        n = t.shape[0]
+        out[:, :3, :3] += s * (rot @ k).reshape(n, 3, 3) + (1.0 - c) * (rot @ kk).reshape(n, 3, 3)
+    else:
+        out[:, :3, 3] += angle[:, None] * (rot @ joint.axis).reshape(-1, 3)
+    return out
+
+
 def _twist_effect(frames: Array, points: Array, effect: Array, full: bool) -> Array:
-    """d(point, world rotation)/d(params) for local twists ``effect @ params`` at ``frames``: (R, 6, k).
+    """d(point, world rotation)/d(params) for local twists ``effect @ params`` at ``frames``: (R, 6, k)
+    (the point rows only, (R, 3, k), unless ``full``).
 
     A local twist (v, w) at a frame (R, t) moves a point p by R v + (R w) x (p - t) and turns the
     world frame by R w.
     """
-    r = frames[:, :3, :3]
-    turn = r @ effect[3:]
+    n, k = frames.shape[0], effect.shape[1]
+    flat = np.ascontiguousarray(frames[:, :3, :3]).reshape(n * 3, 3)
+    turn = (flat @ effect[3:]).reshape(n, 3, k)
     lx, ly, lz = (points - frames[:, :3, 3]).T[:, :, None]
     tx, ty, tz = turn[:, 0], turn[:, 1], turn[:, 2]
-    out = np.zeros((frames.shape[0], 6, effect.shape[1]))
-    out[:, :3] = r @ effect[:3]
+    out = np.zeros((n, 6 if full else 3, k))
+    out[:, :3] = (flat @ effect[:3]).reshape(n, 3, k)
     # + turn x lever, written out: np.cross on these small stacked arrays costs more than the rest.
     out[:, 0] += ty * lz - tz * ly
     out[:, 1] += tz * lx - tx * lz

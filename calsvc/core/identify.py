@@ -306,12 +306,14 @@ class _Problem:
             x = self.full(z)
             xkey = x.tobytes() + bytes([self.joints])
             if xkey not in self.shared:
-                if len(self.shared) > 4:
-                    self.shared.clear()
+                # One entry: a large data set's Jacobian is hundreds of MB; the probe and the fit
+                # that starts at the same point share it, later points need their own anyway.
+                self.shared.clear()
                 self.shared[xkey] = self.model.residuals_and_jacobian(x, self.obs, self.angular, joints=self.joints)
             r, j = self.shared[xkey]
             self._r = self._with_prior(r * self.weights, z)
-            jac = j[:, self.active] * self.weights[:, None]
+            jac = j[:, self.active]  # a copy, weighted in place
+            jac *= self.weights[:, None]
             if self.prior_rows.size:
                 rows = np.zeros((self.prior_rows.size, len(self.active)))
                 rows[np.arange(self.prior_rows.size), self.prior_rows] = self.prior_w[self.prior_rows]
@@ -355,9 +357,9 @@ def _levenberg_marquardt(problem: _Problem, z: Array, max_iterations: int) -> Fi
     for iteration in range(1, max_iterations + 1):
         scale = np.linalg.norm(jac, axis=0)
         scale = np.where(scale > 0, scale, 1.0)
-        js = jac / scale
-        a = js.T @ js
-        g = js.T @ r
+        # The normal equations of the unit-norm columns, without a scaled copy of the Jacobian.
+        a = (jac.T @ jac) / np.outer(scale, scale)
+        g = (jac.T @ r) / scale
         step = np.linalg.solve(a + lam * np.eye(len(g)), -g)
         predicted = float(step @ (lam * step - g))
         if predicted <= 1e-12 * cost:  # the model promises nothing more: at the minimum
@@ -384,9 +386,8 @@ def _levenberg_marquardt(problem: _Problem, z: Array, max_iterations: int) -> Fi
     # 1e-3 (the parameters would move by a few hundredths of their standard errors) has converged.
     scale = np.linalg.norm(jac, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
-    js = jac / scale
-    g = js.T @ r
-    remaining = float(-g @ np.linalg.lstsq(js.T @ js, -g, rcond=None)[0])
+    g = (jac.T @ r) / scale
+    remaining = float(-g @ np.linalg.lstsq((jac.T @ jac) / np.outer(scale, scale), -g, rcond=None)[0])
     if remaining <= max(1e-3, 1e-9 * cost):
         return Fit(problem.full(z), max_iterations, 0.5 * cost, True, "converged (within tolerance at the limit)")
     return Fit(problem.full(z), max_iterations, 0.5 * cost, False, "iteration limit reached")
@@ -448,9 +449,10 @@ def _check_motion(model: ErrorModel, x: Array, obs: Observations, opts: Identify
 def initial_base(chain: SerialChain, obs: Observations, marker0: Mapping[str, Array]) -> Array:
     """Instrument->base start by rigid registration of nominal marker positions onto measurements."""
     tips = chain.fk(obs.q)
-    offsets = np.array([np.asarray(marker0.get(m, np.zeros(3)), dtype=float).reshape(-1)[:3]
-                        if np.asarray(marker0.get(m, np.zeros(3))).shape != (4, 4)
-                        else np.asarray(marker0[m])[:3, 3] for m in obs.marker])
+    start = {m: (np.asarray(marker0.get(m, np.zeros(3)), dtype=float).reshape(-1)[:3]
+                 if np.asarray(marker0.get(m, np.zeros(3))).shape != (4, 4)
+                 else np.asarray(marker0[m], dtype=float)[:3, 3]) for m in obs.markers}
+    offsets = np.array([start[m] for m in obs.marker])
     nominal = np.einsum("rij,rj->ri", tips[:, :3, :3], offsets) + tips[:, :3, 3]
     return register(nominal, obs.position)
 
@@ -538,14 +540,14 @@ def calibrate(
         local = analyse(frame_probe.jacobian(x0[frame_candidates]), [model.names[i] for i in frame_candidates],
                         opts.tol)
         frame_kept = [frame_candidates[i] for i in local.kept]
+        del frame_probe  # its Jacobian copies
     before = _solve(_Problem(model, obs, frame_kept, x0, opts), opts)
-    if opts.check_data:
-        _check_motion(model, before.x, obs, opts)
     prior_sigma = _prior_sigma(model, opts.priors)
     x_struct = _structure_point(model, before.x, prior_sigma)
     shared: dict[bytes, tuple[Array, Array]] = {}
     probe = _Problem(model, obs, list(range(model.size)), x_struct, opts, shared)
     ident = analyse(probe.jacobian(x_struct), model.names, opts.tol, candidates)
+    del probe  # its weighted copy of the full Jacobian
     warnings: list[str] = []
     if opts.check_data:
         needed = structural_rank(model, candidates, opts.tol, x_struct)
@@ -556,6 +558,7 @@ def calibrate(
                 f"{obs.n_poses} poses identify only {ident.rank} of the {needed} identifiable parameters; "
                 f"measure at least {max(min_poses, 2 * min_poses)} well-spread poses"
             )
+        _check_motion(model, before.x, obs, opts)
     if ident.condition > opts.condition_warning:
         warnings.append(
             f"condition number {ident.condition:.3g}: the poses are poorly spread, some parameters are weakly "
