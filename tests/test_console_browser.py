@@ -75,15 +75,15 @@ def test_operator_runs_a_campaign_sees_it_live_and_the_estop_stops_the_robot(liv
     seen: list[str] = []
     sign_in(driver, live.url, "olga")
     wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, "#cell-motta table.devices"), what="the cell and its devices")
-    card = driver.find_element(By.ID, "cell-motta")
-    assert "robot" in card.text and "romer" in card.text and "abb-s3" in card.text and "idle" in card.text
+    card = driver.execute_script("return document.getElementById('cell-motta').innerText")  # redrawn live: no handle
+    assert "robot" in card and "romer" in card and "abb-s3" in card and "idle" in card
     seen += foreign_requests(driver, live.url)
 
     # A short campaign to its end: the results page, the report and the downloads.
     driver.find_element(By.LINK_TEXT, "motta").click()
     wait(driver, lambda d: d.find_elements(By.ID, "start-form"), what="the start form")
     Select(driver.find_element(By.ID, "plan")).select_by_value("random")
-    for name, value in (("count", "12"), ("validation", "6"), ("seed", "4")):
+    for name, value in (("count", "12"), ("validation", "6"), ("seed", "4"), ("verify", "4")):
         field = driver.find_element(By.NAME, name)
         field.clear()
         field.send_keys(value)
@@ -91,17 +91,21 @@ def test_operator_runs_a_campaign_sees_it_live_and_the_estop_stops_the_robot(liv
     wait(driver, lambda d: "/campaigns/motta-" in d.current_url, what="the live page")
     wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "done", timeout=60,
          what="the short campaign to finish")
-    assert text_of(driver, "progress-text") == "18/18"
+    # 12 calibration + 6 validation poses, then 4 verification targets moved to twice (nominal, compensated)
+    assert text_of(driver, "progress-text") == "26/26"
     assert int(driver.find_element(By.ID, "chart").get_attribute("data-points")) >= 8
     assert "validation" in text_of(driver, "errors") and "after" in text_of(driver, "errors")
     seen += foreign_requests(driver, live.url)
     driver.find_element(By.LINK_TEXT, "Results and report →").click()
     wait(driver, lambda d: d.find_elements(By.ID, "downloads"), what="the results page")
     links = [a.get_attribute("href") for a in driver.find_elements(By.CSS_SELECTOR, "#downloads a")]
-    assert [u.rsplit("/", 1)[1] for u in links] == ["cell.urdf", "robot.urdf", "errors.csv", "report.json"]
+    assert [u.rsplit("/", 1)[1] for u in links] == ["cell.urdf", "robot.urdf", "errors.csv", "report.json",
+                                                    "verification.json"]
     driver.switch_to.frame(driver.find_element(By.ID, "report"))
     wait(driver, lambda d: "Calibration report" in d.find_element(By.TAG_NAME, "h1").text, timeout=60,
          what="the report in its frame")
+    headings = [h.text for h in driver.find_elements(By.TAG_NAME, "h2")]
+    assert "Accuracy" in headings and "Verification" in headings, headings
     images = driver.execute_script("return Array.from(document.images, i => [i.complete, i.naturalWidth])")
     assert len(images) >= 4 and all(ok and w > 300 for ok, w in images), images
     driver.switch_to.default_content()

@@ -15,7 +15,8 @@ from pathlib import Path
 import anyio.to_thread
 
 FILES = {"cell.urdf": "application/xml", "robot.urdf": "application/xml", "errors.csv": "text/csv",
-         "report.json": "application/json"}
+         "report.json": "application/json", "verification.json": "application/json"}
+INPUTS = ("report.json", "errors.csv", "verification.json")  # what the report is drawn from
 
 
 class ReportError(Exception):
@@ -56,7 +57,8 @@ class Reports:
             raise ReportError(f"the result directory {result_dir} is not reachable from the console's host")
         out = self.cache / cell / campaign / "report.html"
         with self._lock(f"{cell}/{campaign}"):
-            if out.is_file() and out.stat().st_mtime >= (directory / "report.json").stat().st_mtime:
+            newest = max((directory / n).stat().st_mtime for n in INPUTS if (directory / n).is_file())
+            if out.is_file() and out.stat().st_mtime >= newest:
                 return out
             try:
                 render_report(load_result(directory), out)
