@@ -43,9 +43,12 @@ def driver(tmp_path: Path) -> Iterator[Any]:
 
 
 def wait(driver: Any, condition: Any, timeout: float = RUN, what: str = "") -> Any:
+    from selenium.common.exceptions import StaleElementReferenceException
     from selenium.webdriver.support.ui import WebDriverWait
 
-    return WebDriverWait(driver, timeout, poll_frequency=0.05).until(condition, what)
+    # Live parts of a page are redrawn on every update: an element found a moment ago may be gone.
+    return WebDriverWait(driver, timeout, poll_frequency=0.05,
+                         ignored_exceptions=[StaleElementReferenceException]).until(condition, what)
 
 
 def text_of(driver: Any, element_id: str) -> str:
@@ -176,7 +179,8 @@ def test_viewer_sees_no_controls_and_a_forged_control_post_is_refused(live: Site
         wait(driver, lambda d: d.find_elements(By.CSS_SELECTOR, f"#campaigns tr[data-campaign='{cid}']"),
              what="the campaign list")
         assert driver.find_elements(By.ID, "start-form") == [] and driver.find_elements(By.TAG_NAME, "form") != []
-        assert "paused" in driver.find_element(By.CSS_SELECTOR, f"#campaigns tr[data-campaign='{cid}']").text
+        wait(driver, lambda d: "paused" in d.find_element(By.CSS_SELECTOR, f"#campaigns tr[data-campaign='{cid}']").text,
+             what="the campaign paused in the list")
         driver.get(f"{live.url}/cells/motta/campaigns/{cid}")
         wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "paused",
              what="the live page")
