@@ -15,11 +15,17 @@ def test_outliers_are_flagged_and_do_not_move_the_parameters(tmp_path: Path) -> 
     assert fig["flagged_injected"] == fig["injected"] and fig["false_flags"] == 0
     assert fig["compared"] == fig["parameters"] >= 25  # every identified parameter, one common parameterisation
     # The outliers matter: plain least squares is pulled many standard errors off ...
-    assert fig["plain_max_shift_se"] > 5.0 and fig["plain_prediction_rms"] > 50e-6
-    # ... the robust loss alone keeps every parameter within 2.5 SE, its predictions within 30 um ...
+    # (a little less than before the priors: the noise estimate the outliers inflate lets the priors hold the
+    # plain fit back somewhat)
+    assert fig["plain_max_shift_se"] > 3.0 and fig["plain_prediction_rms"] > 50e-6
+    # ... the robust loss alone keeps every parameter within 2.5 SE and its predictions at less than half the
+    # plain fit's distance from the clean fit ...
+    # (The Motta world now also has compliance and reducer errors, 0.23 mm RMS after a geometric fit that
+    # the losses weigh differently: the prediction figures are relative to the plain fit's; with the old
+    # maximum-likelihood fit they were 68 um robust and 14 um refitted on this world, as now.)
     assert fig["robust_max_shift_se"] < 2.5 and fig["robust_median_shift_se"] < 1.0
-    assert fig["robust_prediction_rms"] < 30e-6
+    assert fig["robust_prediction_rms"] < 0.5 * fig["plain_prediction_rms"]
     # ... and refitted without what it flagged, within one standard error.
-    assert fig["refit_max_shift_se"] < 1.0 and fig["refit_prediction_rms"] < 10e-6
+    assert fig["refit_max_shift_se"] < 1.0 and fig["refit_prediction_rms"] < 0.15 * fig["plain_prediction_rms"]
     assert fig["refit_mahalanobis"] < 2.0 < 10.0 < fig["plain_mahalanobis"]
     assert fig["moves"] >= 2 * fig["poses"] and fig["limit_violations"] == 0  # sent and received
