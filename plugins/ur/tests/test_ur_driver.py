@@ -283,6 +283,11 @@ def test_scripted_refused_recipe_names_the_missing_field() -> None:
 
 
 # --- driver <-> emulator ----------------------------------------------------------------------
+def quantum(world: World) -> float:
+    """How far an encoder reading may be from the commanded angle: half a count, plus rounding."""
+    return world.config.errors.encoder_resolution / 2 + 1e-12
+
+
 @pytest.fixture
 def cell() -> Iterator[tuple[World, UREmulator, URConfig]]:
     world = World(preset("ensta-ur10e"))
@@ -321,8 +326,8 @@ def test_emulator_pose_by_pose(cell: tuple[World, UREmulator, URConfig]) -> None
     for q in POSES:
         robot.move_joints(q)
         robot.wait_settled(3.0)
-        assert np.allclose(robot.read_joints(), q, atol=1e-12)
-        assert np.allclose(world.encoder_joints(), q, atol=1e-12)
+        assert np.allclose(robot.read_joints(), world.encoder_joints(), atol=1e-12)  # exactly what the encoders read
+        assert np.allclose(world.encoder_joints(), q, atol=quantum(world))  # the target, to an encoder count
         assert np.allclose(robot.read_tcp_pose().matrix(), world.controller_tcp(), atol=1e-9)
     robot.close()
     assert emu.controller.errors == [] and emu.controller.ignored == []
@@ -338,7 +343,7 @@ def test_emulator_cartesian_move(cell: tuple[World, UREmulator, URConfig]) -> No
     goal[:3, 3] += [0.03, -0.02, 0.05]
     robot.move_cartesian(Pose.from_matrix(goal))
     robot.wait_settled(3.0)
-    assert np.allclose(world.controller_tcp(), goal, atol=1e-7)
+    assert np.allclose(world.controller_tcp(), goal, atol=1e-7 + 12 * quantum(world))  # 6 joints, arm < 2 m
     with pytest.raises(Unreachable):
         robot.move_cartesian(Pose((5.0, 0.0, 0.0)))
     robot.close()
@@ -375,7 +380,7 @@ def test_emulator_protective_stop_is_a_fault_then_unlocks(cell: tuple[World, URE
     assert emu.controller.safety_mode == SafetyMode.NORMAL
     robot.move_joints(POSES[0])
     robot.wait_settled(2.0)
-    assert np.allclose(robot.read_joints(), POSES[0])
+    assert np.allclose(robot.read_joints(), POSES[0], atol=quantum(world))
     robot.close()
 
 
@@ -422,7 +427,7 @@ def test_emulator_dropped_and_garbled_packages_never_give_a_wrong_value(
     robot.wait_settled(3.0)
     emu.drop_rate, emu.corrupt_rate = 0.3, 0.25
     for _ in range(60):
-        assert np.allclose(robot.read_joints(), POSES[2], atol=1e-12)
+        assert np.allclose(robot.read_joints(), world.encoder_joints(), atol=1e-12)
     assert robot.rtde.reconnects > 0
     robot.close()
 
@@ -448,7 +453,7 @@ def test_emulator_rtde_stream_rate_and_raw_urscript_program(cell: tuple[World, U
     assert len(packages) > 60  # > 150 Hz (a CB3 streams 125 Hz); 500 Hz nominal, fewer on a loaded machine
     stamps = [p.values["timestamp"] for p in packages]
     assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
-    assert np.allclose(packages[-1].values["actual_q"], [0.2, -1.0, 0.8, -1.2, -1.5, 0.0])
+    assert np.allclose(packages[-1].values["actual_q"], [0.2, -1.0, 0.8, -1.2, -1.5, 0.0], atol=quantum(world))
 
 
 def test_emulator_dashboard_and_primary_interface(cell: tuple[World, UREmulator, URConfig]) -> None:

@@ -52,7 +52,8 @@ def test_ur_rtde_receive_interface_reads_the_world() -> None:
             while s.recv(65536):
                 pass
         deadline = time.monotonic() + 2.0
-        while not np.allclose(world.encoder_joints(), target) and time.monotonic() < deadline:
+        count = world.config.errors.encoder_resolution / 2 + 1e-12  # an encoder reading is the target to half a count
+        while not np.allclose(world.encoder_joints(), target, atol=count) and time.monotonic() < deadline:
             time.sleep(0.01)
         done = subprocess.run([sys.executable, "-c", CLIENT], capture_output=True, text=True, timeout=30)
         assert done.returncode == 0, done.stderr
@@ -61,6 +62,6 @@ def test_ur_rtde_receive_interface_reads_the_world() -> None:
         emu.stop()
     assert got["connected"] and got["mode"] == 7 and got["safety"] == 1 and not got["protective"]
     assert np.allclose(got["q"], world.encoder_joints(), atol=1e-12)
-    assert np.allclose(got["q"], target, atol=1e-12)
+    assert np.allclose(got["q"], target, atol=count)
     assert np.allclose(got["tcp"], pose_vector(world.controller_tcp()), atol=1e-12)
     assert got["timestamp"] > 0
