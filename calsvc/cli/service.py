@@ -42,9 +42,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     csub = c.add_subparsers(dest="verb", required=True, metavar="VERB")
     start = csub.add_parser("start", help="start a campaign")
     _client_args(start)
-    start.add_argument("--plan", choices=["motta", "random", "file"], default="motta",
-                       help="calibration plan: Motta's five cubes, random joint poses, or --poses FILE")
-    start.add_argument("--poses", type=Path, help="CSV of joint targets q1..qN [,set][,region] (with --plan file)")
+    start.add_argument("--plan", choices=["motta", "random", "file", "cartesian"], default="motta",
+                       help="calibration plan: Motta's five cubes, random joint poses, --poses FILE of joint "
+                       "targets, or --poses FILE of Cartesian targets (e.g. `calsvc regional grid`'s grids)")
+    start.add_argument("--poses", type=Path, help="CSV of joint targets q1..qN [,set][,region] (with --plan file); "
+                       "of Cartesian targets x,y,z[,qx,qy,qz,qw][,region] in m, base frame (with --plan cartesian)")
     start.add_argument("--count", type=int, default=100, help="poses of --plan random")
     start.add_argument("--validation", type=int, default=30, help="fresh random validation poses (0: none)")
     start.add_argument("--seed", type=int, default=0)
@@ -88,6 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     d.add_argument("--sim", action="store_true", help="motta: use the in-process sim drivers instead of the emulators")
     d.add_argument("--poses", type=int, default=None,
                    help="ENSTA cells: random calibration poses (default: as many as the slides, 90 / 98)")
+    d.add_argument("--random-poses", action="store_true",
+                   help="ENSTA cells: random calibration configurations instead of the slides' step 2, the "
+                   "identifiability-based selection (calsvc design)")
     d.add_argument("--full-pose", action="store_true",
                    help="ENSTA cells: measure the rigid body's full pose instead of the 7 spheres")
     d.add_argument("--repeats", type=int, default=1,
@@ -343,7 +348,7 @@ def _print_skips(info: Any, indent: str = "    ") -> None:
 # --- campaign -----------------------------------------------------------------------------------
 def start_request(args: argparse.Namespace) -> Any:
     from calsvc.bus.messages import CampaignStart
-    from calsvc.campaign.plans import CartesianPlan, Iso9283Plan, JointsPlan, MottaPlan, RandomPlan
+    from calsvc.campaign.plans import Iso9283Plan, JointsPlan, MottaPlan, RandomPlan
 
     if not 1 <= args.count <= 100000:
         raise UsageError(f"--count {args.count}: the random plan needs 1 to 100000 poses")
@@ -362,33 +367,45 @@ def start_request(args: argparse.Namespace) -> Any:
             validation = [JointsPlan(poses=sets["validation"])]
         if not calibration:
             raise UsageError(f"{args.poses}: no calibration poses")
+    elif args.plan == "cartesian":
+        if args.poses is None:
+            raise UsageError("--plan cartesian needs --poses FILE")
+        calibration = [_cartesian_plan(args.poses)]
     elif args.plan == "random":
         calibration = [RandomPlan(count=args.count, seed=args.seed)]
     else:
         calibration = [MottaPlan(seed=args.seed)]
     verification: list[Any] = []
-    if args.verify < 0:
+    verify, targets, iso = getattr(args, "verify", 0), getattr(args, "targets", None), getattr(args, "iso9283", None)
+    if verify < 0:
         raise UsageError("--verify: the number of verification targets must be 0 or more")
-    if args.verify:
-        verification.append(RandomPlan(count=args.verify, seed=args.seed + 2000))
-    if args.targets is not None:
-        from calsvc.campaign.plans import PlanError, read_targets
-
-        try:  # read here and send the targets: the daemon may run on another machine
-            rows, regions = read_targets(args.targets)
-        except PlanError as exc:
-            raise UsageError(str(exc)) from None
-        if not rows:
-            raise UsageError(f"{args.targets}: no targets")
-        verification.append(CartesianPlan(targets=rows, regions=regions))
-    if args.iso9283 is not None:
-        if args.iso9283 < 1:
-            raise UsageError("--iso9283: at least one cycle")
-        verification.append(Iso9283Plan(cycles=args.iso9283, seed=args.seed))
+    if verify:
+        verification.append(RandomPlan(count=verify, seed=args.seed + 2000))
+    if targets is not None:
+        verification.append(_cartesian_plan(targets))
+    if iso is not None:
+        if not 1 <= iso <= 1000:
+            raise UsageError(f"--iso9283 {iso}: 1 to 1000 cycles")
+        verification.append(Iso9283Plan(cycles=iso, seed=args.seed))
     if verification and args.no_identify:
         raise UsageError("--verify, --targets and --iso9283 run after identification: drop --no-identify")
     return CampaignStart(calibration=calibration, validation=validation, seed=args.seed,
                          identify=not args.no_identify, verification=verification)
+
+
+def _cartesian_plan(path: Path) -> Any:
+    """A CSV of Cartesian targets read here and sent inline: the daemon may run on another machine."""
+    from calsvc.campaign.plans import CartesianPlan, PlanError, read_targets
+
+    try:
+        rows, regions = read_targets(path)
+    except PlanError as exc:
+        raise UsageError(str(exc)) from None
+    if not rows:
+        raise UsageError(f"{path}: no targets")
+    if len(rows) > 100000:
+        raise UsageError(f"{path}: {len(rows)} targets; at most 100000")
+    return CartesianPlan(targets=rows, regions=regions)
 
 
 def read_pose_file(path: Path) -> dict[str, list[list[float]]]:
@@ -697,7 +714,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
     try:
         if args.cell == "motta":
-            if args.full_pose or args.poses is not None:
+            if args.full_pose or args.poses is not None or args.random_poses:
                 raise UsageError("--full-pose and --poses are options of the ENSTA cells (--cell ensta-ur10e)")
             result = run(seed=args.seed, validation=args.validation, state_dir=args.state_dir,
                          as_json=args.json, force_sim=args.sim)
@@ -708,7 +725,7 @@ def _run_demo(args: argparse.Namespace) -> int:
                 raise UsageError("--sim is an option of the motta demo; the ENSTA cells always run on emulators")
             result = demo_ensta.run(args.cell, seed=args.seed, calibration=args.poses, validation=args.validation,
                                     state_dir=args.state_dir, as_json=args.json, full_pose=args.full_pose,
-                                    repeats=args.repeats)
+                                    repeats=args.repeats, design=not args.random_poses)
     except DemoError as exc:
         print(f"calsvc demo: error: {exc}", file=sys.stderr)
         return 1
