@@ -79,12 +79,16 @@ def test_relative_paths_are_relative_to_the_file(tmp_path: Path) -> None:
         load_config(tmp_path / "nope.toml")
 
 
-def test_a_sim_instrument_without_instrument_is_refused_at_load(tmp_path: Path) -> None:
-    """Issue 16: it was a KeyError: 'default' in the daemon log when a campaign started."""
+def test_a_sim_instrument_without_instrument_is_bound_or_refused_at_load(tmp_path: Path) -> None:
+    """Issue 16: it was a KeyError: 'default' in the daemon log when a campaign started. Now (issue 18)
+    the world's only instrument is the default, and a world with several makes naming one a load error."""
     path = tmp_path / "calsvc.toml"
     path.write_text('[cells.c]\nrobot = {driver = "sim"}\ninstruments = [{driver = "sim"}]\n'
                     'model = {robot = "irb120"}\n[cells.c.sim]\npreset = "irb120"\n')
-    with pytest.raises(ConfigError, match=r"calsvc.toml: cells.c.instruments\[0\].instrument: missing .* at960"):
+    assert load_config(path).cells["c"].instruments[0] == {"driver": "sim", "world": "c", "instrument": "at960"}
+    path.write_text(path.read_text() + '[cells.c.sim.instruments.laser]\npose = {xyz = [2.0, 0.0, 0.5]}\n')
+    with pytest.raises(ConfigError, match=r"calsvc.toml: cells.c.instruments\[0\].instrument: world 'c' has "
+                       r"instruments at960, laser: name one"):
         load_config(path)
 
 
