@@ -429,7 +429,7 @@ def _bind_sim(config: Config) -> str | None:
                 return f"{_loc(loc + ('world',))}: no simulated world {world!r} (known: {known})"
             wc = world_configs[world]
             if kind == "robot" and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
-                return (f"{_loc(loc + ('world',))}: world {world!r} simulates an {wc.robot}, but the cell's "
+                return (f"{_loc(loc + ('world',))}: world {world!r} simulates robot {wc.robot}, but the cell's "
                         f"model is {cell.model.robot}")
             if kind == "instrument":
                 instruments = sorted(wc.instruments)
@@ -445,7 +445,7 @@ def _bind_sim(config: Config) -> str | None:
             table.setdefault("world", world)
         wc = world_configs.get(own) if own is not None else None
         if wc is not None and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
-            return (f"cells.{name}.sim.preset: preset {cell.sim.preset!r} simulates an {wc.robot}, "  # type: ignore[union-attr]
+            return (f"cells.{name}.sim.preset: preset {cell.sim.preset!r} simulates robot {wc.robot}, "  # type: ignore[union-attr]
                     f"but the cell's model is {cell.model.robot}")
     return None
 

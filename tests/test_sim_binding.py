@@ -74,7 +74,7 @@ def test_a_sim_device_without_any_world_is_refused() -> None:
 
 def test_a_world_of_another_robot_than_the_model_is_refused() -> None:
     msg = refused({"drill": KR240 | {"sim": {"preset": "motta"}}})
-    assert "world 'drill' simulates an irb2000, but the cell's model is kr240_r2900" in msg
+    assert "world 'drill' simulates robot irb2000, but the cell's model is kr240_r2900" in msg
 
 
 def test_an_instrument_the_world_lacks_is_refused_naming_the_world_instruments() -> None:
