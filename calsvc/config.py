@@ -160,7 +160,12 @@ class SimConfig(_Model):
         'refer to one\'s address as "${emulator:NAME}"')
     deterministic_noise: bool = Field(
         default=True, description="reseed the world's noise per (campaign seed, pose, repeat) so that a "
-        "resumed campaign measures exactly what an uninterrupted one would")
+        "resumed campaign measures what an uninterrupted one would (exactly so with idealised = true: the "
+        "world's motion history, thermal warm-up and backlash, restarts with the daemon's process)")
+    idealised: bool = Field(
+        default=False, description="only the preset's geometric errors and instrument noise, none of its "
+        "motion-history or unmodelled terms (calsvc.sim.cells.idealised): for tests that need a restarted "
+        "world to be the same world")
     instruments: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="instruments placed in the world besides the preset's (or replacing "
         "one of its names): NAME -> {pose = {xyz, rpy}, noise = {kind, sigma, per_metre, angular_sigma, "
@@ -176,6 +181,10 @@ class SimConfig(_Model):
         config = preset(self.preset, seed=self.seed, time_scale=self.time_scale)
         for name, spec in self.instruments.items():
             config.instruments[name] = InstrumentSpec.model_validate(spec)
+        if self.idealised:
+            from calsvc.sim.cells import idealised
+
+            config = idealised(config)
         return config
 
 
@@ -420,7 +429,7 @@ def _bind_sim(config: Config) -> str | None:
                 return f"{_loc(loc + ('world',))}: no simulated world {world!r} (known: {known})"
             wc = world_configs[world]
             if kind == "robot" and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
-                return (f"{_loc(loc + ('world',))}: world {world!r} simulates an {wc.robot}, but the cell's "
+                return (f"{_loc(loc + ('world',))}: world {world!r} simulates robot {wc.robot}, but the cell's "
                         f"model is {cell.model.robot}")
             if kind == "instrument":
                 instruments = sorted(wc.instruments)
@@ -436,7 +445,7 @@ def _bind_sim(config: Config) -> str | None:
             table.setdefault("world", world)
         wc = world_configs.get(own) if own is not None else None
         if wc is not None and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
-            return (f"cells.{name}.sim.preset: preset {cell.sim.preset!r} simulates an {wc.robot}, "  # type: ignore[union-attr]
+            return (f"cells.{name}.sim.preset: preset {cell.sim.preset!r} simulates robot {wc.robot}, "  # type: ignore[union-attr]
                     f"but the cell's model is {cell.model.robot}")
     return None
 
