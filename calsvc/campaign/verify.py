@@ -83,9 +83,18 @@ class Calibrated:
         self.chain: SerialChain = replace(chain, joints=limited)
         self.base = _pose(report["base_in_measurement"])
         self.markers = {m: _pose(v) for m, v in report["markers"].items()}
+        # Joint compliance and cyclic joint errors of the complete model (model.json), if any.
+        self.deflection = None
+        if (result_dir / "model.json").exists():
+            from calsvc.io.modelfile import read_model_file
+
+            self.deflection = read_model_file(result_dir).deflection()
 
     def marker_in_measurement(self, q: np.ndarray, marker: str) -> np.ndarray:
-        tips = self.chain.fk(np.atleast_2d(q))
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        if self.deflection is not None:
+            q = q + self.deflection(q)
+        tips = self.chain.fk(q)
         off = self.markers[marker][:3, 3]
         pts = np.einsum("pij,j->pi", tips[:, :3, :3], off) + tips[:, :3, 3]
         out: np.ndarray = pts @ self.base[:3, :3].T + self.base[:3, 3]
@@ -117,7 +126,7 @@ def compensate(cal: Calibrated, safety: Safety, mode: str, marker: str, targets:
     nominal_off = safety.markers.get(marker, np.zeros(3))
     model = CompensationModel(calibrated=cal.chain, nominal=safety.chain,
                               tool=se3.transform(translation=cal.markers[marker][:3, 3]),
-                              nominal_tool=se3.transform(translation=nominal_off))
+                              nominal_tool=se3.transform(translation=nominal_off), deflection=cal.deflection)
     full = all(len(t) == 7 for t in targets)
     if full:
         arr = np.array([se3.transform(se3.quat_to_matrix(np.array(t[3:])), np.array(t[:3])) for t in targets])
