@@ -202,8 +202,9 @@ def test_shutdown_during_verification_resumes_without_repeating_a_move(tmp_path:
     measured = {p.idx: p.q for p in journal.poses(cid, "measured") if p.set == "verification"}
     assert 3 <= len(measured) < 8
     holder.pop("cell")
-    cell.resume_crashed()
+    cell.resume_crashed()  # as a restarted daemon does: the campaign waits for an operator's resume
     assert cell.runner is not None
+    cell.runner.resume()
     cell.runner.join(120)
     row = journal.campaign(cid)
     assert row is not None and row.status == "done", row.reason
@@ -212,3 +213,55 @@ def test_shutdown_during_verification_resumes_without_repeating_a_move(tmp_path:
     assert all(after[i] == q for i, q in measured.items())  # the moves already measured were kept
     plans = [b for _, _, b in journal.documents(cid, "event") if b.get("phase") == "verification-plan"]
     assert [len(b["poses"]) for b in plans] == [8, 8 - len(measured)]
+
+
+def test_campaign_start_verification_options(tmp_path: Path) -> None:
+    from argparse import Namespace
+
+    from calsvc.cli.main import UsageError
+    from calsvc.cli.service import start_request
+
+    def args(**kw: Any) -> Namespace:
+        base = {"plan": "motta", "poses": None, "count": 100, "validation": 10, "seed": 2, "no_identify": False,
+                "verify": 0, "targets": None, "iso9283": None}
+        return Namespace(**(base | kw))
+
+    path = tmp_path / "t.csv"
+    path.write_text("x,y,z,qx,qy,qz,qw,region\n1.0,0.1,1.0,1,0,0,0,hole-1\n")
+    req = start_request(args(verify=12, targets=path, iso9283=30))
+    kinds = [p.kind for p in req.verification]
+    assert kinds == ["random", "cartesian", "iso9283"]
+    assert req.verification[0].count == 12 and req.verification[1].regions == ["hole-1"]
+    assert req.verification[1].targets == [[1.0, 0.1, 1.0, 1.0, 0.0, 0.0, 0.0]] and req.verification[2].cycles == 30
+    assert start_request(args()).verification == []
+    cart = start_request(args(plan="cartesian", poses=path))
+    assert cart.calibration[0].kind == "cartesian" and cart.calibration[0].regions == ["hole-1"]
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y\n1,2\n")
+    for kw, message in (({"targets": bad}, "bad.csv:1: need a header with x,y,z"),
+                        ({"verify": -1}, "--verify"), ({"iso9283": 0}, "--iso9283 0"),
+                        ({"verify": 3, "no_identify": True}, "drop --no-identify")):
+        with pytest.raises(UsageError, match=message):
+            start_request(args(**kw))
+
+
+def test_the_regional_grid_file_is_a_cartesian_plan(tmp_path: Path) -> None:
+    """`calsvc regional grid` writes tool poses a cartesian plan runs as they are (Scraggs's grids)."""
+    from calsvc.cli.main import main
+
+    grid = tmp_path / "grid.csv"
+    assert main(["regional", "grid", "--regions", "deploy/cells/kr240-fixture.yaml", "--out", str(grid)]) == 0
+    lines = grid.read_text().splitlines()
+    (tmp_path / "top.csv").write_text("\n".join([lines[0]] + [r for r in lines[1:] if r.startswith("top,")]) + "\n")
+    chain = robots.load("kr240_r2900")
+    safety = Safety.for_cell(chain, CellConfig.model_validate(
+        {"robot": {"driver": "sim"}, "instruments": [{"driver": "sim"}], "model": {"robot": "kr240_r2900"},
+         "markers": {"tcp": [0.0, 0.0, 0.4]}}))
+    poses = list(expand(CartesianPlan(path=str(tmp_path / "top.csv")), safety, "calibration"))
+    assert len(poses) == 75 and {p.region for p in poses} == {"top"}
+    assert all(p.reason is None for p in poses)
+    for p in poses[::10]:
+        tip = chain.fk(np.array(p.q))
+        tcp = tip[:3, :3] @ np.array([0.0, 0.0, 0.4]) + tip[:3, 3]
+        assert tcp == pytest.approx(p.target[:3], abs=1e-5)
+        assert np.linalg.norm(se3.log3(tip[:3, :3].T @ se3.quat_to_matrix(np.array(p.target[3:])))) < 1e-5
