@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plugins": ("calsvc.cli.plugins", "list installed robot, instrument and emulator plugins"),
     "emulate": ("calsvc.cli.emulate", "run device emulators on one simulated cell until Ctrl-C"),
     "serve": ("calsvc.cli.service", "run the calibration daemon"),
-    "schema": ("calsvc.cli.service", "write the JSON Schemas of every zenoh payload"),
+    "schema": ("calsvc.cli.service", "the JSON Schemas of every zenoh payload (stdout, or files with --out)"),
     "status": ("calsvc.cli.service", "state of a running daemon's cells"),
     "campaign": ("calsvc.cli.service", "start, watch, list, export, pause, resume or abort campaigns"),
     "demo": ("calsvc.cli.service", "the whole job on emulated devices: ABB IRB2000 + ROMER (default), or an "
