@@ -73,7 +73,9 @@ def emulator_cell(seed: int = 4, repeats: int = 2, settle_delay: float = 0.01) -
             "model": {"robot": "irb2000"}, "markers": {"tcp": [0.0, 0.0, 0.05]},
             "safety": {"joint_limits_deg": {"2": [-40.0, 40.0], "3": [-50.0, 50.0]}},
             "measure": {"repeats": repeats, "settle_delay": settle_delay},
-            "sim": {"preset": "motta", "seed": seed, "emulators": {"abb-s3": {}, "romer": {}}}}
+            # idealised: the world restarts with the killed daemon; the realistic preset's motion history
+            # (thermal warm-up, backlash) would make the re-measured pose differ from an uninterrupted run's.
+            "sim": {"preset": "motta", "seed": seed, "idealised": True, "emulators": {"abb-s3": {}, "romer": {}}}}
 
 
 @dataclass
