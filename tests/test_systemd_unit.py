@@ -324,7 +324,8 @@ romer = {{}}
         assert info.status == "done" and info.statistics is not None, info.reason
         # pyserial on pseudo-terminals (the serial emulators): termios, ioctls, select.
         serial = call(session, keys.key("serial", keys.STATUS), None, CellState, timeout=10)
-        assert serial.state == "idle" and [d.state for d in serial.devices] == ["connected", "connected"], serial
+        # "connected" until the state thread's first poll, then the devices' own states (idle, ready).
+        assert serial.state == "idle" and all(d.state in ("connected", "idle", "ready") for d in serial.devices), serial
         start = CampaignStart(calibration=[RandomPlan(count=4, seed=3)], validation=[], identify=False)
         info = call(session, keys.key("serial", keys.CAMPAIGN_START), start, CampaignInfo, timeout=30)
         while info.status not in ("done", "failed", "aborted", "paused"):
