@@ -17,8 +17,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from calsvc.core.priors import PriorError, Priors, apply_spec
 from calsvc.plugins import PluginLoadError, Registry, registry
 
 EMULATOR_REF = re.compile(r"^\$\{emulator:([A-Za-z0-9_.-]+)\}$")
@@ -206,11 +207,47 @@ class CellConfig(_Model):
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     measure: MeasureConfig = Field(default_factory=MeasureConfig)
     retries: RetryConfig = Field(default_factory=RetryConfig)
+    priors: dict[str, str] = Field(
+        default_factory=dict,
+        description='identification priors, NAME -> 1-sigma with a unit or "free", as `calsvc identify --prior`: '
+        'a group (lengths, angles, joint-offsets, markers, base) or a parameter / prefix (joint2.q0, joint6.); '
+        'e.g. {"joint-offsets": "2mrad", "markers": "1mm"}. Unset groups keep the defaults '
+        "(lengths 1mm, angles 2mrad, joint-offsets 5mrad, markers 5mm, base free)")
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     sim: SimConfig | None = None
     auto_resume: bool = Field(
         default=False, description="resume this cell's unfinished campaign by itself when the daemon starts "
         "(after a restart or a reboot); default: it waits, paused, for `calsvc campaign resume`")
+
+    @field_validator("markers")
+    @classmethod
+    def _markers_in_metres(cls, markers: dict[str, tuple[float, float, float]]) -> dict[str, tuple[float, float, float]]:
+        # A marker 3 m from the flange is not a marker: such offsets are millimetres (all named at once).
+        bad = [f"{name} ({', '.join(f'{v:g}' for v in xyz)})" for name, xyz in markers.items()
+               if max(abs(v) for v in xyz) > 3.0]
+        if bad:
+            raise ValueError(f"offsets {'; '.join(bad)} look like millimetres: marker offsets are metres")
+        return markers
+
+    @field_validator("priors")
+    @classmethod
+    def _priors_parse(cls, value: dict[str, str]) -> dict[str, str]:
+        prior_set(value)
+        return value
+
+    def identify_priors(self) -> Priors:
+        """The priors this cell's identification uses."""
+        return prior_set(self.priors)
+
+
+def prior_set(specs: dict[str, str]) -> Priors:
+    priors = Priors()
+    try:
+        for name, value in specs.items():
+            priors = apply_spec(priors, f"{name}={value}")
+    except PriorError as exc:
+        raise ValueError(str(exc)) from None
+    return priors
 
 
 class Config(_Model):
@@ -286,9 +323,6 @@ def _check_cell(reg: Registry, name: str, cell: CellConfig) -> str | None:
                 InstrumentSpec.model_validate(spec)
             except ValidationError as exc:
                 return _first_error(exc, loc + ("sim", "instruments", inst_name))
-        problem = _check_sim_instruments(name, cell)
-        if problem:
-            return problem
     try:
         chain = load_cell_model(cell).chain
     except ValueError as exc:
@@ -304,26 +338,6 @@ def _check_cell(reg: Registry, name: str, cell: CellConfig) -> str | None:
         if lo >= hi or lo * scale < joint.lower - 1e-9 or hi * scale > joint.upper + 1e-9:
             return (f"{where}: [{lo:g}, {hi:g}] must be an interval inside the model's limits "
                     f"[{joint.lower / scale:g}, {joint.upper / scale:g}]")
-    return None
-
-
-def _check_sim_instruments(name: str, cell: CellConfig) -> str | None:
-    """A ``sim`` instrument on the cell's own world must name one of the preset's instruments (caught
-    here rather than as a KeyError when a campaign starts)."""
-    from calsvc.sim.cells import preset
-
-    assert cell.sim is not None
-    world = cell.sim.world or name
-    known = [*preset(cell.sim.preset).instruments, *cell.sim.instruments]
-    for i, table in enumerate(cell.instruments):
-        if table.get("driver") != "sim" or table.get("world", world) != world:
-            continue
-        inst = table.get("instrument", "default")
-        if inst not in known:
-            where = _loc(("cells", name, "instruments", i, "instrument"))
-            given = "missing (it defaults to 'default')" if "instrument" not in table else f"{inst!r}"
-            return (f"{where}: {given}: the {cell.sim.preset!r} world has instruments {', '.join(known)}; "
-                    f'add instrument = "{known[0]}"')
     return None
 
 
@@ -415,7 +429,7 @@ def _bind_sim(config: Config) -> str | None:
                 return f"{_loc(loc + ('world',))}: no simulated world {world!r} (known: {known})"
             wc = world_configs[world]
             if kind == "robot" and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
-                return (f"{_loc(loc + ('world',))}: world {world!r} simulates an {wc.robot}, but the cell's "
+                return (f"{_loc(loc + ('world',))}: world {world!r} simulates robot {wc.robot}, but the cell's "
                         f"model is {cell.model.robot}")
             if kind == "instrument":
                 instruments = sorted(wc.instruments)
@@ -431,7 +445,7 @@ def _bind_sim(config: Config) -> str | None:
             table.setdefault("world", world)
         wc = world_configs.get(own) if own is not None else None
         if wc is not None and cell.model.robot is not None and wc.urdf is None and wc.robot != cell.model.robot:
-            return (f"cells.{name}.sim.preset: preset {cell.sim.preset!r} simulates an {wc.robot}, "  # type: ignore[union-attr]
+            return (f"cells.{name}.sim.preset: preset {cell.sim.preset!r} simulates robot {wc.robot}, "  # type: ignore[union-attr]
                     f"but the cell's model is {cell.model.robot}")
     return None
 

@@ -14,6 +14,7 @@ import dataclasses
 import json
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -74,10 +75,11 @@ def parse_vector(text: str, n: int, option: str) -> np.ndarray:
     return np.array(values)
 
 
-def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str, ...] = ()) -> tuple[
-        list[str], dict[str, Any]]:
-    """Header and columns of a CSV: numeric columns as float arrays (finite), text columns as lists of
-    stripped strings. Blank lines are skipped; every problem names the file, line and column."""
+def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str, ...] = (),
+                       numeric: Callable[[str], bool] | None = None) -> tuple[list[str], dict[str, Any]]:
+    """Header and columns of a CSV: numeric columns as float arrays (finite), text columns (and, given
+    ``numeric``, every column it rejects) as lists of stripped strings. Blank lines are skipped;
+    every problem names the file, line and column."""
     try:
         lines = path.read_text().splitlines()
     except OSError as exc:
@@ -104,13 +106,14 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
         raise InputError(f"{path}: no rows after the header")
     columns: dict[str, Any] = {}
     for k, col in enumerate(head):
-        cells = [row[k].strip() for row in body]
-        if col in text_columns:
-            columns[col] = cells
+        cells = [row[k] for row in body]
+        if col in text_columns or (numeric is not None and not numeric(col)):
+            columns[col] = [c.strip() for c in cells]
             continue
         try:
-            values = np.array(cells, dtype=float)
+            values = np.fromiter(map(float, cells), dtype=float, count=len(cells))
         except ValueError:
+            cells = [c.strip() for c in cells]
             values = np.array([_number(c) for c in cells])
         bad = np.flatnonzero(~np.isfinite(values))
         if bad.size:
@@ -238,9 +241,13 @@ def run_compensate(args: argparse.Namespace) -> int:
         controller_tcp = se3.transform(model.tool[:3, :3], parse_vector(args.controller_tcp, 3, "--controller-tcp"))
         model = dataclasses.replace(model, nominal_tool=controller_tcp)
     chain = model.calibrated
-    head, cols = read_numeric_table(args.targets, ["x", "y", "z"], text_columns=("id",))
-    count = len(cols["x"])
     quat_cols = ["qx", "qy", "qz", "qw"]
+
+    def is_numeric(col: str) -> bool:
+        return col in ("x", "y", "z", *quat_cols, *chain.joint_names) or (col[:1] == "q" and col[1:].isdigit())
+
+    head, cols = read_numeric_table(args.targets, ["x", "y", "z"], text_columns=("id",), numeric=is_numeric)
+    count = len(cols["x"])
     full = all(c in head for c in quat_cols)
     if any(c in head for c in quat_cols) and not full:
         raise InputError(f"{args.targets}:1: orientations need all of qx,qy,qz,qw")
@@ -320,15 +327,23 @@ def run_compensate(args: argparse.Namespace) -> int:
 
 def write_targets(path: Path, ids: list[str], q: np.ndarray, targets: np.ndarray, residual: np.ndarray,
                   converged: np.ndarray) -> None:
+    """The output CSV, one formatted line per target; numbers with 12 significant digits (1e-11 rad,
+    1e-12 m: far below any controller's resolution, as in the URDFs calsvc writes)."""
+    import io
+
     from calsvc.core import se3
 
     full = targets.ndim == 3
     xyz = targets[:, :3, 3] if full else targets
     parts = [q, xyz] + ([se3.matrix_to_quat(targets[:, :3, :3])] if full else []) + [residual[:, None]]
     numbers = np.hstack(parts).tolist()
-    flags = ["1" if c else "0" for c in converged]
+    header = ["id", *[f"q{i + 1}" for i in range(q.shape[1])], "x", "y", "z",
+              *(["qx", "qy", "qz", "qw"] if full else []), "residual", "converged"]
+    quoted = io.StringIO()
+    csv.writer(quoted, lineterminator="\n").writerows([[i] for i in ids])  # ids with commas or quotes
+    fields = quoted.getvalue().split("\n")
+    fmt = "%s," + ",".join(["%.12g"] * len(numbers[0])) + ",%d\r\n" if numbers else ""
     with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["id", *[f"q{i + 1}" for i in range(q.shape[1])], "x", "y", "z",
-                    *(["qx", "qy", "qz", "qw"] if full else []), "residual", "converged"])
-        w.writerows([ident, *map(repr, row), flag] for ident, row, flag in zip(ids, numbers, flags, strict=True))
+        fh.write(",".join(header) + "\r\n")
+        fh.write("".join(fmt % (ident, *row, bool(ok)) for ident, row, ok in zip(fields, numbers, converged,
+                                                                                   strict=False)))

@@ -73,6 +73,9 @@ START_FORM = """<details class="card start" open><summary>Start a campaign</summ
 <label>Validation poses <input name="validation" type="number" min="0" value="30"></label>
 <label>Seed <input name="seed" type="number" value="0"></label>
 <label>Pose file <input name="poses" id="poses" type="file" accept=".csv,text/csv"></label>
+<label>Verification targets (random) <input name="verify" type="number" min="0" value="0"></label>
+<label>Verification targets file <input name="targets" id="targets" type="file" accept=".csv,text/csv"></label>
+<label>ISO 9283 pose test, cycles <input name="iso9283" type="number" min="1" placeholder="none"></label>
 <label>Name <input name="name" maxlength="200" placeholder="optional"></label>
 <label class="check"><input name="identify" type="checkbox" checked> identify and validate at the end</label>
 <button type="submit" id="start">Start</button></form></details>"""
@@ -101,7 +104,7 @@ def campaign(session: Session, cell: str, cid: str) -> str:
 <section class="card"><h2>Position error</h2>
 <p class="hint">Nominal model on the calibration poses measured so far (instrument frame registered), after each
 pose; after identification, the calibrated model on each pose set.</p>
-<svg id="chart" class="chart" viewBox="0 0 800 260" role="img" aria-label="position error per pose"></svg>
+<svg id="chart" class="chart" viewBox="0 0 800 290" role="img" aria-label="position error per pose"></svg>
 <table class="list"><thead><tr><th>set</th><th></th><th>mean (mm)</th><th>max (mm)</th><th>n</th></tr></thead>
 <tbody id="errors"></tbody></table></section>
 <section class="card"><h2>Device faults</h2><ul id="faults" class="faults"><li class="muted">none</li></ul>
