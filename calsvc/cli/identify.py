@@ -250,6 +250,8 @@ def run_identify(args: argparse.Namespace) -> int:
         raise UsageError(f"--prior: {exc}") from None
     except InsufficientData as exc:
         raise InputError(f"{args.observations}: {exc}") from exc
+    except ValueError as exc:  # too few usable points for the frames (e.g. registration): the data's fault
+        raise InputError(f"{args.observations}: cannot identify from these observations: {exc}") from None
     regions = {"calibration": read_regions(args.observations)}
     if args.validation:
         regions["validation"] = read_regions(args.validation)
