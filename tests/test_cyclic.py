@@ -27,7 +27,7 @@ def test_cyclic_jacobian_matches_finite_differences() -> None:
     x[n_geo : n_geo + 6] = 1e-6
     _, jac = model.residuals_and_jacobian(x, obs)
     for i in [0, 9, 25, n_geo, n_geo + 3, *range(model.size - 24, model.size, 5), model.size - 1]:
-        h = 1e-10 if n_geo <= i < n_geo + 6 else 1e-7
+        h = 1e-8 if n_geo <= i < n_geo + 6 else 1e-7  # 1e-10 is at the rounding noise of the residuals
         dx = np.zeros(model.size)
         dx[i] = h
         num = (model.residuals(x + dx, obs) - model.residuals(x - dx, obs)) / (2 * h)
