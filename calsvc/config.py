@@ -19,6 +19,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from calsvc.core.priors import PriorError, Priors, apply_spec
 from calsvc.plugins import PluginLoadError, Registry, registry
 
 EMULATOR_REF = re.compile(r"^\$\{emulator:([A-Za-z0-9_.-]+)\}$")
@@ -42,6 +43,10 @@ class ZenohConfig(_Model):
     connect: list[str] = Field(default_factory=list, description="endpoints (routers, peers) to connect to")
     multicast_scouting: bool = Field(default=False, description="zenoh multicast scouting (off: loopback only)")
     config_file: str | None = Field(default=None, description="a zenoh json5 config file to start from")
+    credentials: Path | None = Field(
+        default=None, description="local-only with credentials: a file of `user:password` lines (0600, e.g. "
+        "a systemd credential); every peer or client must give one of them (zenoh usrpwd), so a local "
+        "account without a password cannot drive the robot. Clients: `--credentials FILE` (one line)")
     overrides: dict[str, Any] = Field(
         default_factory=dict,
         description="json5 paths -> values inserted verbatim, e.g. TLS or user/password: "
@@ -58,6 +63,8 @@ class ZenohConfig(_Model):
             conf.insert_json5("listen/endpoints", json.dumps(self.listen))
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(self.connect))
+        if self.credentials is not None:
+            conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(self.credentials)))
         for key, value in self.overrides.items():
             conf.insert_json5(key, json.dumps(value))
         return conf
@@ -65,8 +72,8 @@ class ZenohConfig(_Model):
     def client(self) -> ZenohConfig:
         """The configuration a local client uses to reach a daemon configured with this one."""
         if self.mode == "client" or not self.listen:
-            return self.model_copy(update={"listen": []})
-        return self.model_copy(update={"mode": "client" if self.mode == "router" else "peer",
+            return self.model_copy(update={"listen": [], "credentials": None})
+        return self.model_copy(update={"mode": "client" if self.mode == "router" else "peer", "credentials": None,
                                        "listen": [], "connect": self.listen + self.connect})
 
 
@@ -82,6 +89,12 @@ class ModelConfig(_Model):
     robot: str | None = Field(default=None, description="bundled model name (see `calsvc robots`)")
     urdf: Path | None = Field(default=None, description="nominal URDF (with `tip`)")
     tip: str | None = Field(default=None, description="the frame the markers hang from")
+    level: Literal["auto", "nominal", "frame", "offsets", "geometric", "compliance", "cyclic"] = Field(
+        default="auto", description="model level identified after a campaign; auto: chosen by cross-validation")
+    folds: int = Field(default=5, ge=2, description="cross-validation folds of level = auto")
+    payload: float = Field(default=0.0, ge=0, description="kg at the tip: gravity torques of the compliance levels")
+    payload_com: tuple[float, float, float] = Field(default=(0.0, 0.0, 0.0),
+                                                    description="payload centre of mass in the tip frame (m)")
 
     @model_validator(mode="after")
     def _one_source(self) -> ModelConfig:
@@ -147,7 +160,12 @@ class SimConfig(_Model):
         'refer to one\'s address as "${emulator:NAME}"')
     deterministic_noise: bool = Field(
         default=True, description="reseed the world's noise per (campaign seed, pose, repeat) so that a "
-        "resumed campaign measures exactly what an uninterrupted one would")
+        "resumed campaign measures what an uninterrupted one would (exactly so with idealised = true: the "
+        "world's motion history, thermal warm-up and backlash, restarts with the daemon's process)")
+    idealised: bool = Field(
+        default=False, description="only the preset's geometric errors and instrument noise, none of its "
+        "motion-history or unmodelled terms (calsvc.sim.cells.idealised): for tests that need a restarted "
+        "world to be the same world")
     instruments: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="instruments placed in the world besides the preset's (or replacing "
         "one of its names): NAME -> {pose = {xyz, rpy}, noise = {kind, sigma, per_metre, angular_sigma, "
@@ -163,6 +181,10 @@ class SimConfig(_Model):
         config = preset(self.preset, seed=self.seed, time_scale=self.time_scale)
         for name, spec in self.instruments.items():
             config.instruments[name] = InstrumentSpec.model_validate(spec)
+        if self.idealised:
+            from calsvc.sim.cells import idealised
+
+            config = idealised(config)
         return config
 
 
@@ -185,6 +207,12 @@ class CellConfig(_Model):
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     measure: MeasureConfig = Field(default_factory=MeasureConfig)
     retries: RetryConfig = Field(default_factory=RetryConfig)
+    priors: dict[str, str] = Field(
+        default_factory=dict,
+        description='identification priors, NAME -> 1-sigma with a unit or "free", as `calsvc identify --prior`: '
+        'a group (lengths, angles, joint-offsets, markers, base) or a parameter / prefix (joint2.q0, joint6.); '
+        'e.g. {"joint-offsets": "2mrad", "markers": "1mm"}. Unset groups keep the defaults '
+        "(lengths 1mm, angles 2mrad, joint-offsets 5mrad, markers 5mm, base free)")
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
     sim: SimConfig | None = None
     auto_resume: bool = Field(
@@ -200,6 +228,26 @@ class CellConfig(_Model):
         if bad:
             raise ValueError(f"offsets {'; '.join(bad)} look like millimetres: marker offsets are metres")
         return markers
+
+    @field_validator("priors")
+    @classmethod
+    def _priors_parse(cls, value: dict[str, str]) -> dict[str, str]:
+        prior_set(value)
+        return value
+
+    def identify_priors(self) -> Priors:
+        """The priors this cell's identification uses."""
+        return prior_set(self.priors)
+
+
+def prior_set(specs: dict[str, str]) -> Priors:
+    priors = Priors()
+    try:
+        for name, value in specs.items():
+            priors = apply_spec(priors, f"{name}={value}")
+    except PriorError as exc:
+        raise ValueError(str(exc)) from None
+    return priors
 
 
 class Config(_Model):

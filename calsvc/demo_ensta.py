@@ -13,10 +13,16 @@ Line of sight: the emulator hides a sphere the robot's links cover, the driver (
 ``full_pose``: the rigid body (solved by the cameras from the spheres; its frame is sphere m1's)
 is measured instead, position and orientation, and identification runs on full poses.
 
-The floor: in simulation the world's truth is known, so the demo also fits the world's own
-generating parameterisation (started at the truth, every parameter free) to the same calibration
-data and evaluates it on the same validation measurements. That is the best any calibrator can do
-on these measurements; the truth itself shows the pure camera noise.
+The geometric floor: in simulation the world's truth is known, so the demo also fits the world's
+own geometric parameterisation (started at the truth, every placement parameter free) to the same
+calibration data and evaluates it on the same validation measurements. That is the best any
+geometric calibrator can do on these measurements. The cell also has what no geometric model
+holds (reducer cyclic errors, compliance, warm-up, the camera's volume distortion): the geometric
+truth itself is off the measurements by those, and the floor fit cannot remove them either.
+
+The headline is measured, as in the slides: after identification the robot is moved to fresh
+configurations' targets with the compensated model and the cameras measure where it went
+(``verified``).
 """
 
 from __future__ import annotations
@@ -122,6 +128,32 @@ def _require_plugins(cell: str) -> None:
             raise DemoError(f"the {cell} demo needs the {name} plugin: {exc}") from None
 
 
+# --- step 2 of the slides: pose selection by identifiability ---------------------------------------
+DESIGN_POOL = 400
+"""Random joint candidates drawn for the design (those with every sphere inside the envelope are the pool)."""
+
+
+def designed_poses(cell: str, n: int, seed: int) -> tuple[list[list[float]], dict[str, Any]]:
+    """``n`` calibration configurations chosen from a random pool for the D-criterion of the
+    identifiable parameters (``calsvc design``: greedy, then exchange), as the slides' step 2."""
+    from calsvc import robots
+    from calsvc.core.design import feasible, joint_candidates, regressor, select
+
+    chain = robots.load(MODELS[cell])
+    offsets = {m: np.array(xyz) for m, xyz in nominal_markers(cell).items()}
+    pool = joint_candidates(chain, DESIGN_POOL, np.random.default_rng(seed + 500))
+    box = (np.array(ENVELOPE["min"]), np.array(ENVELOPE["max"]))
+    pool = pool[feasible(chain, pool, list(offsets.values()), box=box)]
+    if len(pool) < n:
+        raise DemoError(f"pose design: only {len(pool)} of {DESIGN_POOL} candidates fit the envelope, {n} needed")
+    reg = regressor(chain, pool, offsets)
+    chosen = select(reg, n, exchange_passes=1)  # one pass: the demo stays quick
+    poses = [[float(v) for v in pool[i]] for i in chosen.chosen]
+    return poses, {"method": "D-optimal (calsvc design): greedy + one exchange pass", "pool": int(len(pool)),
+                   "parameters": len(chosen.names), "exchanges": chosen.exchanges,
+                   "O1": chosen.indices.get("O1"), "log_det": chosen.indices.get("logdet")}
+
+
 # --- the floor ------------------------------------------------------------------------------------
 def truth_model(world: Any, instrument: str, markers: list[str], full_pose: bool) -> ErrorModel:
     """The world's generating model in the calibration parameterisation: x = 0 is the truth."""
@@ -206,13 +238,13 @@ def angle_errors(poses: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
 # --- the run -------------------------------------------------------------------------------------
 def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None, validation: int = 50,
         state_dir: Path | None = None, as_json: bool = False, full_pose: bool = False,
-        repeats: int = 1) -> dict[str, Any]:
+        repeats: int = 1, verify: int = VERIFY_TARGETS, design: bool = True) -> dict[str, Any]:
     import zenoh
 
     from calsvc.bus import keys
     from calsvc.bus.messages import CampaignInfo, CampaignResults, CampaignStart, ResultsRequest
     from calsvc.bus.rpc import RpcError, call
-    from calsvc.campaign.plans import RandomPlan
+    from calsvc.campaign.plans import JointsPlan, RandomPlan
     from calsvc.cli.service import watch
     from calsvc.config import ConfigError, ZenohConfig, parse_config
     from calsvc.daemon import Daemon
@@ -227,8 +259,8 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
     _require_plugins(cell)
     state = Path(state_dir) if state_dir is not None else Path(tempfile.mkdtemp(prefix=f"calsvc-{cell}-"))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    if n_cal < 1 or validation < 1 or repeats < 1:
-        raise DemoError("the calibration and validation pose counts and the repeats must be at least 1")
+    if n_cal < 1 or validation < 1 or repeats < 1 or verify < 1:
+        raise DemoError("the calibration, validation and verification counts and the repeats must be at least 1")
     try:
         config = parse_config(ensta_config(cell, state, endpoint, seed, full_pose, repeats), "demo configuration")
     except ConfigError as exc:
@@ -246,15 +278,22 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
         session = zenoh.open(ZenohConfig(listen=[], connect=[endpoint]).to_zenoh())
         try:
             # Fresh random configurations; their targets are the nominal model's m1 positions there.
-            request = CampaignStart(calibration=[RandomPlan(count=n_cal, seed=seed)],
+            cal_plans: list[Any] = [RandomPlan(count=n_cal, seed=seed)]
+            selection: dict[str, Any] = {"method": "random joint configurations"}
+            if design:
+                poses, selection = designed_poses(cell, n_cal, seed)
+                cal_plans = [JointsPlan(poses=poses)]
+            say(f"calibration poses: {selection['method']}"
+                + (f", {n_cal} of {selection['pool']} candidates" if design else ""))
+            request = CampaignStart(calibration=cal_plans,
                                     validation=[RandomPlan(count=validation, seed=seed + 1000)],
-                                    verification=[RandomPlan(count=VERIFY_TARGETS, seed=seed + 2000)],
+                                    verification=[RandomPlan(count=verify, seed=seed + 2000)],
                                     seed=seed, name=f"demo {cell}")
             try:
                 info = call(session, keys.key(cell, keys.CAMPAIGN_START), request, CampaignInfo, timeout=60.0)
                 what = "rigid-body poses" if full_pose else "poses x 7 spheres"
-                say(f"campaign {info.id}: {n_cal} random calibration + {validation} validation {what}, "
-                    f"{VERIFY_TARGETS} verification targets x nominal + compensated")
+                say(f"campaign {info.id}: {n_cal} calibration + {validation} random validation {what}, "
+                    f"{verify} verification targets x nominal + compensated")
                 final = watch(session, cell, info.id, as_json=False, quiet=as_json, until_paused=True)
                 results = call(session, keys.key(cell, keys.CAMPAIGN_RESULTS),
                                ResultsRequest(campaign=info.id, observations=True), CampaignResults, timeout=60.0)
@@ -267,6 +306,7 @@ def run(cell: str = "ensta-ur10e", seed: int = 1, calibration: int | None = None
     if final.status != "done" or not final.statistics or results.report is None:
         raise DemoError(f"campaign {final.id} ended {final.status}: {final.reason}")
     details = summarise(cell, world, results, final, full_pose, read_csv, repeats)
+    details["pose_selection"] = selection
     out = uniform(cell, final, details.pop("devices"), time.perf_counter() - started, details)
     for warning in results.report.get("warnings", []):
         say(f"warning: {warning}")
@@ -355,7 +395,7 @@ def table(out: dict[str, Any]) -> str:
     configs = f"{o['configurations']['calibration']} of {o['configurations']['planned']}"
     w(f"{'Measurements configurations':34s} {s['configurations']:>22d} {configs:>20s}\n")
     w(f"{'Initial accuracy (mm)':34s} {s['initial_mm']:>22.1f} {o['initial_mm']:>20.3f}\n")
-    w(f"{'(Best) final accuracy (mm)':34s} {s['final_mm']:>22.1f} {o['final_mm']:>20.3f}\n")
+    w(f"{'(Best) final accuracy, model (mm)':34s} {s['final_mm']:>22.1f} {o['final_mm']:>20.3f}\n")
     w(f"{'Improvement rate':34s} {s['improvement']:>21.1f}% {o['improvement']:>19.1f}%\n")
     w("\nmean positioning error per sphere on the validation poses (mm)\n")
     w(f"{'sphere':8s} {'rows':>5s} {'before':>9s} {'after':>9s}\n")
@@ -370,10 +410,10 @@ def table(out: dict[str, Any]) -> str:
     else:
         w(f"spheres seen per calibration pose: mean {sp['mean']:.1f}, min {sp['min']}, max {sp['max']} "
           f"(occluded ones are missing); {o['configurations']['skipped']} poses skipped (none in sight)\n")
-    w("\nthe floor (simulation only: the world's truth is known)\n")
-    w(f"  fit of the world's generating model ({f['floor_parameters']} parameters, from the truth) on the same "
+    w("\nthe geometric floor (simulation only: the world's truth is known)\n")
+    w(f"  fit of the world's geometric model ({f['floor_parameters']} parameters, from the truth) on the same "
       f"data: {f['floor_fit']['mean'] * 1e3:.4f} mm mean on the validation measurements\n")
-    w(f"  the truth itself (pure camera noise of the averaged measurements): {f['truth']['mean'] * 1e3:.4f} mm "
+    w(f"  the geometric truth itself (camera noise + what no geometric model holds): {f['truth']['mean'] * 1e3:.4f} mm "
       f"(expected for {f['frame_sigma'] * 1e3:g} mm per frame over {f['samples_per_measurement']} frames: "
       f"{f['expected_noise_mean'] * 1e3:.4f} mm)\n")
     w(f"  ours: {o['final_mm']:.4f} mm = {o['validation']['mean'] / f['floor_fit']['mean']:.2f} x the floor; "

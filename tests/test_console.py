@@ -223,8 +223,7 @@ def test_operator_controls_reach_the_daemon(console: tuple[TestClient, Recording
 
 
 def test_the_start_form_is_validated_like_the_cli(console: tuple[TestClient, RecordingMesh]) -> None:
-    from argparse import Namespace
-
+    from calsvc.cli.main import build_parser
     from calsvc.cli.service import start_request
 
     client, mesh = console
@@ -235,7 +234,10 @@ def test_the_start_form_is_validated_like_the_cli(console: tuple[TestClient, Rec
 
     cases = [({"plan": "spiral"}, "plan: must be motta, random or file"),
              ({"plan": "random", "count": "many"}, "count: must be an integer"),
-             ({"plan": "random", "validation": -1}, "validation: 0 or more"),
+             ({"plan": "random", "validation": -1}, "--validation -1: 0 (none) to 100000 poses"),
+             ({"plan": "random", "count": 0}, "--count 0: the random plan needs 1 to 100000 poses"),
+             ({"plan": "motta", "verify": 5, "identify": False}, "run after identification: drop --no-identify"),
+             ({"plan": "motta", "targets_name": "t.csv", "targets_csv": "x,y,z\n1,2\n"}, "t.csv"),
              ({"plan": "file"}, "choose a pose file"),
              ({"plan": "file", "poses_name": "cell7.csv", "poses_csv": "q1,q2\n0.1,0.2\n0.1,x\n"},
               "cell7.csv:3: joint values q1..qN must be numbers"),
@@ -252,9 +254,11 @@ def test_the_start_form_is_validated_like_the_cli(console: tuple[TestClient, Rec
     sent = mesh.calls[-1][3]
     assert sent.calibration[0].poses == [[0, 0.1, 0.2, 0, 0.5, 0]] and sent.validation[0].poses == [[0, 0.2, 0.2, 0, 0.5, 0]]
     assert not sent.identify
-    start({"plan": "motta", "seed": "5", "validation": "12", "name": " line 3 "})
-    cli = start_request(Namespace(plan="motta", poses=None, count=100, validation=12, seed=5, no_identify=False))
+    start({"plan": "motta", "seed": "5", "validation": "12", "verify": "7", "iso9283": "3", "name": " line 3 "})
+    argv = ["campaign", "start", "--seed", "5", "--validation", "12", "--verify", "7", "--iso9283", "3"]
+    cli = start_request(build_parser(argv).parse_args(argv))
     assert mesh.calls[-1][3] == cli.model_copy(update={"name": "line 3"})
+    assert [p.kind for p in cli.verification] == ["random", "iso9283"]
 
 
 def test_sign_out_and_removed_users_end_the_session(console: tuple[TestClient, RecordingMesh], users_file: Path,
@@ -313,3 +317,72 @@ def test_a_slow_client_is_dropped_and_the_publisher_never_waits() -> None:
 
     received, slow_left, dropped, other = asyncio.run(scenario())
     assert received == QUEUE + 50 and dropped and slow_left == 1 and other == 0  # only the end-of-stream marker left
+
+
+def test_the_event_stream_carries_the_cells_publications(users_file: Path, tmp_path: Path) -> None:
+    hub = Hub()
+    app = build_app(Console(users_file=users_file, mesh=RecordingMesh(), hub=hub, reports=Reports(tmp_path)))
+    with TestClient(app, follow_redirects=False) as client:  # the lifespan binds the hub to the app's loop
+        sign_in(client, "victor")
+        with client.stream("GET", "/api/events?cell=motta") as stream:
+            assert stream.headers["content-type"].startswith("text/event-stream")
+            lines = stream.iter_lines()
+            assert next(lines) == "retry: 2000" and next(lines) == "event: hello"
+            hub.publish_threadsafe(Event("cell-b", "progress", json.dumps({"campaign": "b-1", "done": 1})))
+            hub.publish_threadsafe(Event("motta", "progress", json.dumps({"campaign": "m-1", "done": 2})))
+            got = []
+            for line in lines:  # up to motta's event (a keepalive comes only after 15 quiet seconds)
+                got.append(line)
+                if line.startswith('data: {"campaign": "m-1"'):
+                    break
+            events = [line for line in got if line.startswith(("event:", "data:"))]
+            assert events == ["data: {}", "event: progress", 'data: {"campaign": "m-1", "done": 2}']  # not cell-b's
+    assert hub.history["m-1"][0]["done"] == 2 and hub.subscribers == set()
+
+
+def test_tls_serves_https_with_secure_cookies(users_file: Path, tmp_path: Path) -> None:
+    import http.client
+    import shutil
+    import ssl
+    import subprocess
+    import urllib.request
+
+    from calsvc.console.server import Server, bind
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (to make a test certificate)")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1", "-subj", "/CN=127.0.0.1",
+                    "-addext", "subjectAltName=IP:127.0.0.1", "-keyout", str(key), "-out", str(cert)],
+                   check=True, capture_output=True)
+    console = Console(users_file=users_file, mesh=RecordingMesh(), hub=Hub(), reports=Reports(tmp_path), secure=True)
+    server = Server(console, bind("127.0.0.1:0"), cert, key).start()
+    try:
+        assert server.url.startswith("https://127.0.0.1:")
+        context = ssl.create_default_context(cafile=str(cert))
+        with urllib.request.urlopen(server.url + "/login", context=context, timeout=10) as r:
+            assert r.status == 200 and "Secure" in r.headers["set-cookie"] and "HttpOnly" in r.headers["set-cookie"]
+        with pytest.raises((OSError, http.client.HTTPException)):  # no plain HTTP on the TLS port
+            urllib.request.urlopen(server.url.replace("https", "http") + "/login", timeout=10)
+    finally:
+        server.stop()
+
+
+def test_repeated_failed_sign_ins_lock_the_name(console: tuple[TestClient, RecordingMesh],
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    import calsvc.console.app as app_module
+
+    monkeypatch.setattr(app_module, "LOCK_FAILURES", 2)
+    client, _ = console
+    post = {"content-type": "application/x-www-form-urlencoded"}
+
+    def attempt(password: str) -> int:
+        token = re.search(r'name="csrf" value="([^"]+)"', client.get("/login").text).group(1)  # type: ignore[union-attr]
+        return client.post("/login", content=f"csrf={token}&user=olga&password={password}", headers=post).status_code
+
+    assert [attempt("wrong-1"), attempt("wrong-2")] == [401, 401]
+    assert attempt(USERS["olga"][1]) == 429  # locked: even the right password waits out the window
+    assert client.get("/api/cells").status_code == 401
+    sign_in(client, "victor")  # other names are not locked
+    monkeypatch.setattr(app_module, "LOCK_WINDOW", 0.0)
+    assert attempt(USERS["olga"][1]) == 303

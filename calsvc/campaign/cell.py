@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 import uuid
@@ -16,11 +17,15 @@ import numpy as np
 from calsvc.bus.messages import CampaignInfo, CampaignStart, DeviceState, ErrorCode, Stats
 from calsvc.campaign import verify
 from calsvc.campaign.engine import Devices, Emit, Runner
-from calsvc.campaign.journal import CampaignRow, Journal, JournalWriteError
+from calsvc.campaign.journal import ACTIVE, CampaignRow, Journal, JournalWriteError
 from calsvc.campaign.plans import CartesianPlan, FilePlan, Iso9283Plan, PlanError, PlannedPose, PlanSpec, expand
 from calsvc.campaign.safety import Safety
 from calsvc.config import EMULATOR_REF, CellConfig, load_cell_model
+from calsvc.core.calibrated import CalibratedModel
 from calsvc.core.chain import SerialChain
+from calsvc.io.modelfile import FILENAME as MODEL_FILE
+from calsvc.io.modelfile import read_model_file
+from calsvc.io.observations import InputError
 from calsvc.plugins import Registry
 
 log = logging.getLogger("calsvc.cell")
@@ -47,6 +52,8 @@ class Calibration:
     base: np.ndarray
     markers: dict[str, np.ndarray]
     report: dict[str, Any]
+    model: CalibratedModel | None = None
+    """Every identified term (model.json): compliance and cyclic joint errors for compensation."""
 
 
 class CellRuntime:
@@ -68,6 +75,7 @@ class CellRuntime:
         self.stopping = False
         self._device_state: dict[str, tuple[str, str]] = {}
         self._addresses: dict[str, str] = {}
+        self._built: dict[str, dict[str, str]] = {}  # device -> the emulator addresses it was built with
 
     # --- lifecycle ------------------------------------------------------------------------------
     def open(self) -> None:
@@ -120,45 +128,49 @@ class CellRuntime:
             log.error("cell %s: %s", self.name, self.error)
             return False
         self.devices = Devices(robot, instruments)
+        self._built = {name: dict(self._addresses) for _k, _d, name in self.device_names}
         self.error = ""
         return True
 
     def reconnect(self) -> None:
-        """Close the devices and open them again (resume after a link fault); raises when they cannot be
-        opened. The same :class:`Devices` object is updated, so the campaign runner keeps using it."""
+        """Close every device link and open it again (resume after a link fault); raises when one cannot
+        be opened. The same :class:`Devices` object is updated, so the campaign runner keeps using it;
+        a device whose address moved (an in-process emulator started again on a new pty) is rebuilt."""
         devices = self.devices
         if devices is None:
             if not self.connect():
                 raise CellError("unavailable", self.error)
             return
         with devices.lock:
-            for device in (devices.robot, *devices.instruments.values()):
+            if self.config.sim is not None:  # an in-process emulator whose pty is gone is started again
+                for emu_name, emulator in zip(self.config.sim.emulators, self.emulators, strict=False):
+                    address = self._addresses.get(emu_name, "")
+                    if address.startswith("/dev/") and not os.path.exists(address):
+                        self._addresses[emu_name] = emulator.start()
+            tables = [("robot", "robot", self.config.robot)] + [
+                ("instrument", name, table)
+                for (_k, _d, name), table in zip(self.device_names[1:], self.config.instruments, strict=True)]
+            for kind, name, table in tables:
+                old: Any = devices.robot if name == "robot" else devices.instruments[name]
                 try:
-                    device.close()
-                except Exception as exc:  # a dead link may fail to close: it is replaced anyway
-                    log.debug("cell %s: close before reconnecting: %s", self.name, exc)
-            opened: list[Any] = []
-            try:
-                robot = self.reg.build("robot", _resolve(self.config.robot, self._addresses))
-                instruments = {name: self.reg.build("instrument", _resolve(table, self._addresses))
-                               for (_k, _d, name), table in zip(self.device_names[1:], self.config.instruments,
-                                                                strict=True)}
-                for device in (robot, *instruments.values()):
+                    old.close()
+                except Exception as exc:  # a dead link may fail to close: it is reopened anyway
+                    log.debug("cell %s: close %s before reconnecting: %s", self.name, name, exc)
+                resolved = _resolve(table, self._addresses)
+                device: Any = old if resolved == _resolve(table, self._built.get(name, {})) else \
+                    self.reg.build(kind, resolved)
+                try:
                     device.connect()
-                    opened.append(device)
-            except Exception as exc:
-                for device in opened:
-                    try:
-                        device.close()
-                    except Exception as close_exc:  # already failing: report the first error
-                        log.debug("close after a failed reconnect: %s", close_exc)
-                self.error = f"devices: {type(exc).__name__}: {exc}"
-                raise
-            devices.robot = robot
-            devices.instruments.clear()
-            devices.instruments.update(instruments)
+                except Exception as exc:
+                    self.error = f"devices: {name}: {type(exc).__name__}: {exc}"
+                    raise
+                if name == "robot":
+                    devices.robot = device
+                else:
+                    devices.instruments[name] = device
+                self._built[name] = dict(self._addresses)
             self.error = ""
-            log.info("cell %s: devices reopened", self.name)
+            log.info("cell %s: device links reopened", self.name)
 
     def close(self) -> None:
         self.stopping = True
@@ -274,7 +286,7 @@ class CellRuntime:
         with self.lock:
             if self.devices is None and not self.connect():
                 raise CellError("unavailable", f"cell {self.name} has no working devices: {self.error}")
-            if self.runner is not None and self.runner.alive:
+            if self.runner is not None and self.runner.alive and self.runner.status in ACTIVE:
                 raise CellError("conflict", f"campaign {self.runner.campaign} is {self.runner.status}; "
                                 "abort it or wait for it to finish")
             assert self.devices is not None
@@ -353,13 +365,18 @@ class CellRuntime:
 
     def info(self, row: CampaignRow) -> CampaignInfo:
         counts = self.journal.counts(row.id)
+        status, reason = row.status, row.reason
+        runner = self.runner
+        if runner is not None and runner.campaign == row.id and runner.alive:
+            status, reason = runner.status, runner.reason  # what the runner holds (a journal it cannot write)
         stats = None
         if row.summary and "statistics" in row.summary:
             stats = {s: {ph: Stats(**v) for ph, v in phases.items()} for s, phases in row.summary["statistics"].items()}
         return CampaignInfo(
-            id=row.id, cell=row.cell, name=str(row.request.get("name", "")), status=row.status,  # type: ignore[arg-type]
-            reason=row.reason, created=row.created, updated=row.updated, total=sum(counts.values()),
+            id=row.id, cell=row.cell, name=str(row.request.get("name", "")), status=status,  # type: ignore[arg-type]
+            reason=reason, created=row.created, updated=row.updated, total=sum(counts.values()),
             measured=counts.get("measured", 0), skipped=counts.get("skipped", 0), pending=counts.get("pending", 0),
+            skip_reasons=self.journal.skip_reasons(row.id) if counts.get("skipped") else {},
             result_dir=row.result_dir, statistics=stats)
 
     # --- the calibrated model -------------------------------------------------------------------
@@ -383,14 +400,22 @@ class CellRuntime:
             return se3.transform(se3.quat_to_matrix(np.array(d["quaternion"])), np.array(d["xyz"]))
 
         markers = {m: pose(v) for m, v in report["markers"].items()}
+        model = None
+        if (out / MODEL_FILE).exists():
+            try:
+                model = read_model_file(out)
+            except InputError as exc:
+                log.warning("cell %s: compensating with the geometry only: %s", self.name, exc)
         self.calibration = Calibration(row.id, out, chain, pose(report["base_in_measurement"]),
-                                       {m: t[:3, 3] for m, t in markers.items()}, report)
+                                       {m: t[:3, 3] for m, t in markers.items()}, report, model)
 
 
 def _ik_poses(spec: Any) -> int:
     """How many poses of a plan spec are solved by IK (the slow part of expanding a plan)."""
-    from calsvc.campaign.plans import GridPlan, MottaPlan, RandomPlan
+    from calsvc.campaign.plans import CartesianPlan, GridPlan, MottaPlan, RandomPlan
 
+    if isinstance(spec, CartesianPlan):
+        return len(spec.targets or [])  # a file of targets is bounded by the expansion deadline
     if isinstance(spec, MottaPlan):
         return 3 * 27 + 2 * 9
     if isinstance(spec, GridPlan):

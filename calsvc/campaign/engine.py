@@ -27,9 +27,10 @@ from calsvc.bus.messages import Document, JointsMsg, MeasurementMsg, Progress, S
 from calsvc.campaign import verify
 from calsvc.campaign.journal import Journal, JournalCorrupt, JournalWriteError, ObservationRow, PoseRow
 from calsvc.campaign.safety import Safety
-from calsvc.config import CellConfig
+from calsvc.config import CellConfig, ModelConfig
 from calsvc.core.frames import register
-from calsvc.core.identify import InsufficientData, calibrate
+from calsvc.core.identify import InsufficientData
+from calsvc.core.priors import Priors
 from calsvc.core.stats import error_stats, position_errors
 from calsvc.errors import (
     DeviceError,
@@ -407,12 +408,9 @@ class Runner:
         self._progress(pose, *self.pose_times[-1])
         return True
 
-    def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        """One device call, with the cell's deadline (DeviceHung past it); a link failure is remembered
-        against the device, so that its status shows it until a call succeeds again."""
-        owner = getattr(fn, "__self__", None)
-        name = "robot" if owner is self.devices.robot else next(
-            (n for n, i in self.devices.instruments.items() if i is owner), "device")
+    def _call(self, name: str, fn: Callable[..., Any], *args: Any) -> Any:
+        """One call to device ``name``, with the cell's deadline (DeviceHung past it); a link failure is
+        remembered against the device, so that its status shows it until a call succeeds again."""
         try:
             result = self._caller.call(self.config.measure.device_timeout, fn, *args)
         except (DeviceHung, NotConnected, DeviceFault, ProtocolError) as exc:
@@ -443,7 +441,7 @@ class Runner:
             try:
                 self._reseed(pose.idx, 0)
                 self.moves += 1
-                timing.call(self._call, robot.move_joints, q)
+                timing.call(self._call, "robot", robot.move_joints, q)
             finally:
                 with self._cond:
                     self._starting = False
@@ -452,10 +450,11 @@ class Runner:
         if cfg.settle_delay and self._halt.wait(cfg.settle_delay):
             raise Interrupted()
         with self.devices.lock:
-            q_controller = np.asarray(timing.call(self._call, robot.read_joints), dtype=float)
+            q_controller = np.asarray(timing.call(self._call, "robot", robot.read_joints), dtype=float)
             q_read = q_controller
-            for sensor in self.joint_sensors.values():
-                q_read = merge_joints(q_read, sensor.joint_indices, timing.call(self._call, sensor.read_joints))
+            for sname, sensor in self.joint_sensors.items():
+                q_read = merge_joints(q_read, sensor.joint_indices,
+                                      timing.call(self._call, sname, sensor.read_joints))
             self._q_controller = q_controller
             markers = list(self.config.markers)
             reason = ""
@@ -464,7 +463,7 @@ class Runner:
                 for rep in range(cfg.repeats):
                     self._reseed(pose.idx, 1 + round_ * cfg.repeats + rep)
                     for name, inst in self.marker_instruments.items():
-                        for m in self._measure(inst, markers, timing):
+                        for m in self._measure(name, inst, markers, timing):
                             if m.marker in self.config.markers:
                                 samples.setdefault((name, m.marker), []).append(m)
                 rows, reason = self._average(samples, q_read, last=round_ == cfg.remeasure)
@@ -486,21 +485,21 @@ class Runner:
             chunk = max(0.0, min(SETTLE_CHUNK, deadline - time.monotonic()))
             try:
                 with self.devices.lock:
-                    timing.call(self._call, robot.wait_settled, chunk)
+                    timing.call(self._call, "robot", robot.wait_settled, chunk)
                 return
             except DeviceTimeout:
                 if time.monotonic() >= deadline:
                     raise DeviceTimeout(f"robot still moving after {self.config.measure.settle_timeout:g} s") from None
                 with self.devices.lock:
-                    state = timing.call(self._call, robot.status).state  # a dead link raises here
+                    state = timing.call(self._call, "robot", robot.status).state  # a dead link raises here
                 if state not in ("moving",):
                     raise DeviceFault(f"robot did not settle and reports {state!r}") from None
 
-    def _measure(self, inst: Instrument, markers: list[str], timing: Timing) -> list[Any]:
+    def _measure(self, name: str, inst: Instrument, markers: list[str], timing: Timing) -> list[Any]:
         try:
-            result: list[Any] = timing.call(self._call, inst.measure, markers)
+            result: list[Any] = timing.call(self._call, name, inst.measure, markers)
         except NotSupported:
-            result = timing.call(self._call, inst.measure, None)
+            result = timing.call(self._call, name, inst.measure, None)
         return result
 
     def _average(self, samples: dict[tuple[str, str], list[Any]], q: np.ndarray,
@@ -605,7 +604,8 @@ class Runner:
         try:
             summary, out = identify_campaign(self.journal, self.campaign, self.cell, self.safety,
                                              self.source_urdf, self.results_dir, self.primary,
-                                             source=self.model_origin)
+                                             source=self.model_origin, model=self.config.model,
+                                             priors=self.config.identify_priors())
         except (InsufficientData, ValueError) as exc:
             self._finish("failed", f"identification: {exc}")
             return
@@ -625,9 +625,17 @@ def _after(summary: dict[str, Any] | None) -> dict[str, Stats] | None:
 
 def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety, source_urdf: str,
                       results_dir: Path, instrument: str | None = None,
-                      loss: str = "linear", source: str = "") -> tuple[dict[str, Any], Path]:
-    """Identify from the journalled calibration poses, validate on the held-out ones, write the result dir."""
+                      loss: str = "linear", source: str = "", model: ModelConfig | None = None,
+                      priors: Priors | None = None) -> tuple[dict[str, Any], Path]:
+    """Identify from the journalled calibration poses, validate on the held-out ones, write the result dir.
+
+    ``model`` (the cell's model table) gives the level (default auto), folds and payload; ``priors``
+    the cell's priors. Degenerate data (markers that do not move with the robot, an implausible
+    before error) raise :class:`calsvc.core.identify.DegenerateData`: the campaign ends ``failed``.
+    """
     from calsvc.core.identify import IdentifyOptions
+    from calsvc.core.selection import identify
+    from calsvc.io.modelfile import GravitySpec, model_files
     from calsvc.io.results import write_result_dir
 
     cal = journal.observations(campaign, "calibration", instrument)
@@ -635,12 +643,29 @@ def identify_campaign(journal: Journal, campaign: str, cell: str, safety: Safety
         raise InsufficientData("no calibration pose was measured")
     val = journal.observations(campaign, "validation", instrument)
     # The model's own chain: its limits (not the cell's tighter ones) bound the identifiability probe.
-    result = calibrate(safety.nominal, cal, val, marker0=safety.markers,
-                       options=IdentifyOptions(loss=loss))  # type: ignore[arg-type]
+    level = model.level if model is not None else "auto"
+    gravity: GravitySpec | None = GravitySpec(source_urdf, model.payload if model else 0.0,
+                                              model.payload_com if model else (0.0, 0.0, 0.0))
+    try:
+        torques = gravity.torques(safety.nominal) if gravity is not None else None
+    except (ValueError, RuntimeError):
+        gravity = torques = None
+    result, selection = identify(level, safety.nominal, cal, val, marker0=safety.markers,
+                                 options=IdentifyOptions(loss=loss, priors=Priors() if priors is None else priors),  # type: ignore[arg-type]
+                                 torques=torques, folds=model.folds if model is not None else 5)
+    chosen = selection.chosen if selection is not None else level
     out = results_dir / cell / campaign
     labels = {p.idx: p.region for p in journal.poses(campaign)}
-    write_result_dir(result, source_urdf, out, extra={"campaign": campaign, "cell": cell, "model_source": source},
-                     observations=(cal, val), regions={"calibration": labels, "validation": labels})
+    extra: dict[str, Any] = {"campaign": campaign, "cell": cell, "model_source": source, "model_level": chosen,
+                             "model_file": "model.json"}
+    if selection is not None:
+        extra["model_selection"] = selection.report()
+    skipped = journal.skip_reasons(campaign, limit=50)
+    if skipped:  # shown by the report: why poses of the plan were not measured
+        extra["skipped"] = skipped
+    write_result_dir(result, source_urdf, out, extra=extra, observations=(cal, val),
+                     regions={"calibration": labels, "validation": labels},
+                     files=model_files(result, chosen, safety.nominal.name, gravity))
     report = result.report()
     summary = {"statistics": report["statistics"], "identifiable": report["identifiable"],
                "condition_number": report["condition_number"], "warnings": report["warnings"]}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import sys
@@ -173,6 +174,8 @@ def load_compensation_model(directory: Path, marker: str | None = None, tcp: np.
     from calsvc.core import se3
     from calsvc.core.compensation import CompensationModel
     from calsvc.core.urdf import UrdfError, chain_from_urdf
+    from calsvc.io.modelfile import FILENAME as MODEL_FILE
+    from calsvc.io.modelfile import read_model_file
 
     try:
         report = json.loads((directory / "report.json").read_text())
@@ -203,7 +206,10 @@ def load_compensation_model(directory: Path, marker: str | None = None, tcp: np.
     nominal = _nominal(report, tip, nominal_robot) if need_nominal else calibrated
     if nominal.dof != calibrated.dof:
         raise InputError(f"the nominal model has {nominal.dof} joints, the calibrated one {calibrated.dof}")
-    return CompensationModel(calibrated=calibrated, nominal=nominal, tool=tool, base_in_measurement=base_t)
+    # Joint compliance and cyclic joint errors (model.json): the command is corrected for them too.
+    deflection = read_model_file(directory).deflection() if (directory / MODEL_FILE).exists() else None
+    return CompensationModel(calibrated=calibrated, nominal=nominal, tool=tool, base_in_measurement=base_t,
+                             deflection=deflection)
 
 
 def predicted_accuracy(directory: Path) -> dict[str, Any] | None:
@@ -223,7 +229,7 @@ def predicted_accuracy(directory: Path) -> dict[str, Any] | None:
 def run_compensate(args: argparse.Namespace) -> int:
     from calsvc.cli.identify import units_option, warn
     from calsvc.core import se3
-    from calsvc.core.compensation import CompensationModel, corrected_joints, filtered_targets, to_base
+    from calsvc.core.compensation import corrected_joints, filtered_targets, to_base
     from calsvc.io.observations import joint_columns
     from calsvc.io.units import joint_unit_problems, looks_like_mm, unit_message
 
@@ -233,7 +239,7 @@ def run_compensate(args: argparse.Namespace) -> int:
                                     need_nominal=args.mode == "filtered")
     if args.controller_tcp:
         controller_tcp = se3.transform(model.tool[:3, :3], parse_vector(args.controller_tcp, 3, "--controller-tcp"))
-        model = CompensationModel(model.calibrated, model.nominal, model.tool, controller_tcp, model.base_in_measurement)
+        model = dataclasses.replace(model, nominal_tool=controller_tcp)
     chain = model.calibrated
     quat_cols = ["qx", "qy", "qz", "qw"]
 

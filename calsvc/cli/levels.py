@@ -67,22 +67,16 @@ class LevelFit:
 
     def files(self, robot: str) -> dict[str, str]:
         """Extra result files: model.json (and the gravity URDF of a compliant model)."""
-        import json
+        from calsvc.io.modelfile import model_files
 
-        from calsvc.io.modelfile import FILENAME, GRAVITY_URDF, model_document
-
-        doc = model_document(self.calibrated, robot, self.gravity)
-        out = {FILENAME: json.dumps(doc, indent=2) + "\n"}
-        if doc["gravity"] is not None and self.gravity is not None:
-            out[GRAVITY_URDF] = self.gravity.urdf
-        return out
+        return model_files(self.result, self.level, robot, self.gravity)
 
 
 def identify_level(args: argparse.Namespace, source: ModelSource, cal: Observations, val: Observations | None,
                    markers: Mapping[str, np.ndarray], options: IdentifyOptions,
                    base0: np.ndarray | None = None) -> LevelFit:
     """Fit the requested level, or choose one by cross-validation (``--model auto``)."""
-    from calsvc.core.selection import fit_level, select_model
+    from calsvc.core.selection import identify
     from calsvc.io.modelfile import GravitySpec
 
     if args.payload < 0 or not np.isfinite(args.payload):
@@ -99,15 +93,9 @@ def identify_level(args: argparse.Namespace, source: ModelSource, cal: Observati
         if args.model in ("compliance", "cyclic") and args.payload > 0:
             raise UsageError(f"no gravity model for the compliance level: {exc}") from None
         gravity = None
-    if args.model == "auto":
-        selection = select_model(source.chain, cal, val, marker0=markers, base0=base0, options=options,
+    result, selection = identify(args.model, source.chain, cal, val, marker0=markers, base0=base0, options=options,
                                  torques=torques, folds=args.folds)
-        result = selection.result
-        result.warnings.extend(selection.warnings)
-        return LevelFit(result, selection, gravity, selection.chosen)
-    result = fit_level(args.model, source.chain, cal, val, marker0=markers, base0=base0, options=options,
-                       torques=torques)
-    return LevelFit(result, None, gravity, args.model)
+    return LevelFit(result, selection, gravity, selection.chosen if selection is not None else args.model)
 
 
 def print_selection(selection: Selection) -> None:

@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plugins": ("calsvc.cli.plugins", "list installed robot, instrument and emulator plugins"),
     "emulate": ("calsvc.cli.emulate", "run device emulators on one simulated cell until Ctrl-C"),
     "serve": ("calsvc.cli.service", "run the calibration daemon"),
-    "schema": ("calsvc.cli.service", "write the JSON Schemas of every zenoh payload"),
+    "schema": ("calsvc.cli.service", "the JSON Schemas of every zenoh payload (stdout, or files with --out)"),
     "status": ("calsvc.cli.service", "state of a running daemon's cells"),
     "campaign": ("calsvc.cli.service", "start, watch, list, export, pause, resume or abort campaigns"),
     "demo": ("calsvc.cli.service", "the whole job on emulated devices: ABB IRB2000 + ROMER (default), or an "
@@ -70,6 +70,13 @@ def busy(message: str, quiet: bool = False) -> Any:
 
 class UsageError(Exception):
     """Bad input: printed as one line, exit status 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but a usage error is ONE line on stderr (the command and the problem), exit 2."""
+
+    def error(self, message: str) -> Any:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -115,8 +122,7 @@ def _chosen(argv: Sequence[str]) -> str | None:
 
 def build_parser(argv: Sequence[str] | None = None, everything: bool = False) -> argparse.ArgumentParser:
     """The parser; only the module of the command in ``argv`` is imported (all of them with ``everything``)."""
-    parser = argparse.ArgumentParser(prog="calsvc", description="Robot calibration service",
-                                     formatter_class=HelpFormatter)
+    parser = OneLineParser(prog="calsvc", description="Robot calibration service", formatter_class=HelpFormatter)
     parser.add_argument("--version", action="version", version=f"calsvc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     chosen = _chosen(sys.argv[1:] if argv is None else argv)
@@ -138,9 +144,18 @@ def build_parser(argv: Sequence[str] | None = None, everything: bool = False) ->
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C at any moment, even while the commands are being imported
+        print("calsvc: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    from calsvc.io.observations import InputError
+
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    from calsvc.io.observations import InputError
 
     if not hasattr(args, "func"):
         # The command's module could not be imported (an optional part not installed).
@@ -151,8 +166,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UsageError, InputError) as exc:
         print(f"calsvc {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return 130
     except BrokenPipeError:
         # The reader went away (`calsvc robots --json | head`): stop quietly, as other tools do.
         import os
@@ -165,12 +178,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not isinstance(exc, RpcError):
             raise
         print(f"calsvc {args.command}: {exc}", file=sys.stderr)
-        return 1
+        return 2 if exc.code in ("bad_request", "invalid", "not_found") else 1
     return int(code or 0)
 
 
 if __name__ == "__main__":
     # Run the imported module's main, so UsageError here is the class the command modules raise.
-    from calsvc.cli.main import main as _main
+    from calsvc.cli.main import main as _entry
 
-    sys.exit(_main())
+    sys.exit(_entry())

@@ -27,9 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--json", action="store_true", help="log one JSON object per line (for journald/log shippers)")
     p.set_defaults(func=run_serve)
 
-    s = sub.add_parser("schema", help="write the JSON Schemas of every zenoh payload")
-    s.add_argument("--out", type=Path, default=DEFAULT_SCHEMA_DIR)
-    s.add_argument("--json", action="store_true", help="print the list of files written as JSON")
+    s = sub.add_parser("schema", help="the JSON Schemas of every zenoh payload (stdout, or files with --out)")
+    s.add_argument("--out", type=Path, default=None,
+                   help=f"write one NAME.json per payload into this directory (the repository keeps them in "
+                   f"{DEFAULT_SCHEMA_DIR}); default: print them all as one JSON object")
+    s.add_argument("--json", action="store_true", help="with --out: print the list of files written as JSON")
     s.set_defaults(func=run_schema)
 
     st = sub.add_parser("status", help="state of a running daemon's cells")
@@ -40,18 +42,28 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     csub = c.add_subparsers(dest="verb", required=True, metavar="VERB")
     start = csub.add_parser("start", help="start a campaign")
     _client_args(start)
-    start.add_argument("--plan", choices=["motta", "random", "file"], default="motta",
-                       help="calibration plan: Motta's five cubes, random joint poses, or --poses FILE")
-    start.add_argument("--poses", type=Path, help="CSV of joint targets q1..qN [,set][,region] (with --plan file)")
+    start.add_argument("--plan", choices=["motta", "random", "file", "cartesian"], default="motta",
+                       help="calibration plan: Motta's five cubes, random joint poses, --poses FILE of joint "
+                       "targets, or --poses FILE of Cartesian targets (e.g. `calsvc regional grid`'s grids)")
+    start.add_argument("--poses", type=Path, help="CSV of joint targets q1..qN [,set][,region] (with --plan file); "
+                       "of Cartesian targets x,y,z[,qx,qy,qz,qw][,region] in m, base frame (with --plan cartesian)")
     start.add_argument("--count", type=int, default=100, help="poses of --plan random")
     start.add_argument("--validation", type=int, default=30, help="fresh random validation poses (0: none)")
     start.add_argument("--seed", type=int, default=0)
     start.add_argument("--no-identify", action="store_true", help="only measure")
+    start.add_argument("--verify", type=int, default=0, metavar="N",
+                       help="after identification: N fresh random targets moved to with the nominal model and with "
+                       "the compensation, measured (the measured 'after')")
+    start.add_argument("--targets", type=Path, metavar="FILE",
+                       help="verification targets: CSV x,y,z[,qx,qy,qz,qw][,region] (m, robot base frame)")
+    start.add_argument("--iso9283", type=int, nargs="?", const=30, default=None, metavar="CYCLES",
+                       help="verification: the ISO 9283 pose test (largest cube, P1..P5, 30 cycles), before and after")
     start.add_argument("--watch", action="store_true", help="then watch it to the end")
     start.set_defaults(func=run_start)
     for verb, helptext in (("watch", "live progress and error figures"), ("pause", "pause at the next pose"),
                            ("resume", "resume a paused campaign"), ("abort", "abort (stops the robot)"),
-                           ("list", "every campaign of the cell"), ("export", "write the observation CSVs")):
+                           ("list", "every campaign of the cell"), ("export", "write the observation CSVs"),
+                           ("results", "figures, skipped poses with reasons, the result directory")):
         v = csub.add_parser(verb, help=helptext)
         _client_args(v)
         if verb != "list":
@@ -60,6 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
             v.add_argument("--out", type=Path, default=Path("."), help="directory for <id>-calibration.csv etc.")
             v.add_argument("--instrument", help="instrument (default: the first)")
             v.add_argument("--journal", type=Path, help="read a journal file directly instead of asking the daemon")
+        if verb == "results":
+            v.add_argument("--poses", action="store_true", help="list every pose, not only the skipped ones")
         v.set_defaults(func=run_verb)
 
     d = sub.add_parser("demo", help="the whole job on emulated devices: ABB IRB2000 + ROMER (default), or an "
@@ -70,10 +84,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     d.add_argument("--json", action="store_true", help="print one JSON object")
     d.add_argument("--seed", type=int, default=1, help="world seed (the simulated robot's hidden errors)")
     d.add_argument("--validation", type=int, default=50, help="fresh random validation poses")
-    d.add_argument("--state-dir", type=Path, help="journal and results (default: a new temporary directory)")
+    d.add_argument("--state-dir", type=Path, help="journal and results (default: a new temporary directory, "
+                   "removed at the end unless --keep)")
+    d.add_argument("--keep", action="store_true", help="keep the temporary state dir (journal, results) at the end")
     d.add_argument("--sim", action="store_true", help="motta: use the in-process sim drivers instead of the emulators")
     d.add_argument("--poses", type=int, default=None,
                    help="ENSTA cells: random calibration poses (default: as many as the slides, 90 / 98)")
+    d.add_argument("--random-poses", action="store_true",
+                   help="ENSTA cells: random calibration configurations instead of the slides' step 2, the "
+                   "identifiability-based selection (calsvc design)")
     d.add_argument("--full-pose", action="store_true",
                    help="ENSTA cells: measure the rigid body's full pose instead of the 7 spheres")
     d.add_argument("--repeats", type=int, default=1,
@@ -89,6 +108,9 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="the daemon's calsvc.toml (its zenoh section is used)")
     p.add_argument("--zenoh-config", type=Path,
                    help="a zenoh JSON5 client configuration (a site mesh: TLS certificates, user/password)")
+    p.add_argument("--credentials", type=Path, default=None,
+                   help="a file holding one `user:password` line, for a daemon that asks for credentials "
+                   "([service.zenoh] credentials); default $CALSVC_CREDENTIALS")
     p.add_argument("--cell", help="cell name (default: the only cell that is alive)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for a reply")
     p.add_argument("--json", action="store_true", help="machine-readable output")
@@ -149,7 +171,16 @@ def write_schemas(out: Path) -> list[Path]:
 
 
 def run_schema(args: argparse.Namespace) -> int:
-    written = write_schemas(args.out)
+    if args.out is None:
+        from calsvc.bus.messages import SCHEMAS
+
+        print(json.dumps({name: model.model_json_schema() for name, model in SCHEMAS.items()}, indent=2,
+                         sort_keys=True))
+        return 0
+    try:
+        written = write_schemas(args.out)
+    except OSError as exc:
+        raise UsageError(f"{args.out}: cannot write the schemas: {exc.strerror or exc}") from None
     if args.json:
         print(json.dumps([str(p) for p in written]))
     else:
@@ -174,6 +205,10 @@ class Client:
             zconf = ZenohConfig(listen=[], connect=[args.connect or DEFAULT_ENDPOINT])
         if args.connect and args.config is not None:
             zconf = zconf.model_copy(update={"connect": [args.connect]})
+        user, password = _credentials(getattr(args, "credentials", None))
+        if user is not None:
+            zconf = zconf.model_copy(update={"overrides": {**zconf.overrides, "transport/auth/usrpwd/user": user,
+                                                          "transport/auth/usrpwd/password": password}})
         if getattr(args, "zenoh_config", None) is not None:
             try:
                 native = zenoh.Config.from_file(str(args.zenoh_config))
@@ -190,14 +225,22 @@ class Client:
             first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             raise UsageError(f"cannot open the zenoh session: {first}") from None
         self.timeout = args.timeout
+        if args.cell is not None:
+            cells = self.cells()
+            if args.cell not in cells:
+                self.close()
+                raise UsageError(f"no cell {args.cell!r} answers" + (f" (cells: {', '.join(cells)})" if cells else
+                                 " (no calsvc daemon answers: is `calsvc serve` running? check --connect)"))
         self.cell = args.cell or self._only_cell()
 
     def _only_cell(self) -> str:
         cells = self.cells()
         if len(cells) == 1:
             return cells[0]
+        self.close()
         if not cells:
-            raise UsageError("no calsvc daemon answers (is `calsvc serve` running? check --connect)")
+            raise UsageError("no calsvc daemon answers (is `calsvc serve` running? check --connect; a daemon "
+                             "that asks for credentials needs --credentials)")
         raise UsageError(f"several cells are alive ({', '.join(cells)}): choose one with --cell")
 
     def cells(self) -> list[str]:
@@ -219,14 +262,38 @@ class Client:
         try:
             return call(self.session, keys.key(self.cell, suffix), request, reply_model, timeout or self.timeout)
         except RpcError as exc:
-            raise CommandFailed(str(exc)) from None
+            raise CommandFailed(str(exc), exc.code) from None
 
     def close(self) -> None:
         self.session.close()  # type: ignore[no-untyped-call]
 
 
+BAD_INPUT_CODES = ("bad_request", "invalid", "not_found")
+"""Error replies that mean the request was wrong (exit 2), not that something failed (exit 1)."""
+
+
+def _credentials(path: Path | None) -> tuple[str | None, str | None]:
+    """The `user:password` of a credentials file (or $CALSVC_CREDENTIALS); (None, None) without one."""
+    import os
+
+    if path is None and os.environ.get("CALSVC_CREDENTIALS"):
+        path = Path(os.environ["CALSVC_CREDENTIALS"])
+    if path is None:
+        return None, None
+    try:
+        line = next((ln.strip() for ln in path.read_text().splitlines() if ln.strip()), "")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: cannot read the credentials: {getattr(exc, 'strerror', None) or exc}") from None
+    user, sep, password = line.partition(":")
+    if not sep or not user or not password:
+        raise UsageError(f"{path}: expected one line user:password")
+    return user, password
+
+
 class CommandFailed(Exception):
-    pass
+    def __init__(self, message: str, code: str = "failed") -> None:
+        super().__init__(message)
+        self.code = code
 
 
 def _with_client(args: argparse.Namespace, fn: Any) -> int:
@@ -234,8 +301,8 @@ def _with_client(args: argparse.Namespace, fn: Any) -> int:
     try:
         return int(fn(client) or 0)
     except CommandFailed as exc:
-        print(f"calsvc: error: {exc}", file=sys.stderr)
-        return 1
+        print(f"calsvc {args.command}: error: {exc}", file=sys.stderr)
+        return 2 if exc.code in BAD_INPUT_CODES else 1
     finally:
         client.close()
 
@@ -251,25 +318,44 @@ def run_status(args: argparse.Namespace) -> int:
 
     def go(client: Client) -> int:
         state = client.call(keys.STATUS, None, CellState)
+        faulty = state.state == "fault" or any(d.state in ("fault", "error", "disconnected") for d in state.devices)
         if args.json:
             _print_json(state)
-            return 0
+            return 1 if faulty else 0
         print(f"cell {state.cell}: {state.state}" + (f" ({state.message})" if state.message else ""))
         if state.campaign:
-            print(f"  campaign {state.campaign}")
+            from calsvc.bus.messages import CampaignInfo, CampaignRef
+
+            info = client.call(keys.CAMPAIGN_STATUS, CampaignRef(campaign=state.campaign), CampaignInfo)
+            print(f"  campaign {info.id}: {info.status}, {info.measured}/{info.total} measured, {info.skipped} "
+                  f"skipped" + (f" ({info.reason})" if info.reason else ""))
+            if info.status == "paused":
+                print(f"    waiting for `calsvc campaign resume {info.id}`")
+            _print_skips(info)
         print(f"  calibration in use: {state.calibrated or 'none (nominal model)'}")
         for d in state.devices:
             print(f"  {d.kind:10s} {d.name:12s} {d.driver:10s} {d.state}" + (f" {d.message}" if d.message else ""))
-        return 0
+        return 1 if faulty else 0
 
     return _with_client(args, go)
+
+
+def _print_skips(info: Any, indent: str = "    ") -> None:
+    for reason, n in info.skip_reasons.items():
+        print(f"{indent}skipped {n}: {reason}")
 
 
 # --- campaign -----------------------------------------------------------------------------------
 def start_request(args: argparse.Namespace) -> Any:
     from calsvc.bus.messages import CampaignStart
-    from calsvc.campaign.plans import JointsPlan, MottaPlan, RandomPlan
+    from calsvc.campaign.plans import Iso9283Plan, JointsPlan, MottaPlan, RandomPlan
 
+    if not 1 <= args.count <= 100000:
+        raise UsageError(f"--count {args.count}: the random plan needs 1 to 100000 poses")
+    if not 0 <= args.validation <= 100000:
+        raise UsageError(f"--validation {args.validation}: 0 (none) to 100000 poses")
+    if not 0 <= args.seed <= 2**63 - 1001:
+        raise UsageError(f"--seed {args.seed}: 0 to 2**63 - 1001")
     validation: list[Any] = [RandomPlan(count=args.validation, seed=args.seed + 1000)] if args.validation > 0 else []
     if args.plan == "file":
         if args.poses is None:
@@ -281,12 +367,45 @@ def start_request(args: argparse.Namespace) -> Any:
             validation = [JointsPlan(poses=sets["validation"])]
         if not calibration:
             raise UsageError(f"{args.poses}: no calibration poses")
+    elif args.plan == "cartesian":
+        if args.poses is None:
+            raise UsageError("--plan cartesian needs --poses FILE")
+        calibration = [_cartesian_plan(args.poses)]
     elif args.plan == "random":
         calibration = [RandomPlan(count=args.count, seed=args.seed)]
     else:
         calibration = [MottaPlan(seed=args.seed)]
+    verification: list[Any] = []
+    verify, targets, iso = getattr(args, "verify", 0), getattr(args, "targets", None), getattr(args, "iso9283", None)
+    if verify < 0:
+        raise UsageError("--verify: the number of verification targets must be 0 or more")
+    if verify:
+        verification.append(RandomPlan(count=verify, seed=args.seed + 2000))
+    if targets is not None:
+        verification.append(_cartesian_plan(targets))
+    if iso is not None:
+        if not 1 <= iso <= 1000:
+            raise UsageError(f"--iso9283 {iso}: 1 to 1000 cycles")
+        verification.append(Iso9283Plan(cycles=iso, seed=args.seed))
+    if verification and args.no_identify:
+        raise UsageError("--verify, --targets and --iso9283 run after identification: drop --no-identify")
     return CampaignStart(calibration=calibration, validation=validation, seed=args.seed,
-                         identify=not args.no_identify)
+                         identify=not args.no_identify, verification=verification)
+
+
+def _cartesian_plan(path: Path) -> Any:
+    """A CSV of Cartesian targets read here and sent inline: the daemon may run on another machine."""
+    from calsvc.campaign.plans import CartesianPlan, PlanError, read_targets
+
+    try:
+        rows, regions = read_targets(path)
+    except PlanError as exc:
+        raise UsageError(str(exc)) from None
+    if not rows:
+        raise UsageError(f"{path}: no targets")
+    if len(rows) > 100000:
+        raise UsageError(f"{path}: {len(rows)} targets; at most 100000")
+    return CartesianPlan(targets=rows, regions=regions)
 
 
 def read_pose_file(path: Path) -> dict[str, list[list[float]]]:
@@ -348,7 +467,9 @@ def run_verb(args: argparse.Namespace) -> int:
                     after = ""
                     if c.statistics and "validation" in c.statistics:
                         after = f" validation after {c.statistics['validation']['after'].mean * 1e3:.3f} mm mean"
-                    print(f"{c.id:24s} {c.status:11s} {c.measured}/{c.total} measured, {c.skipped} skipped{after}")
+                    print(f"{c.id:24s} {c.status:11s} {c.measured}/{c.total} measured, {c.skipped} skipped{after}"
+                          + (f" ({c.reason})" if c.reason else ""))
+                    _print_skips(c)
             return 0
         if args.verb == "watch":
             ref = client.call(keys.CAMPAIGN_STATUS, CampaignRef(campaign=args.campaign), CampaignInfo)
@@ -356,6 +477,8 @@ def run_verb(args: argparse.Namespace) -> int:
             return 0 if final.status == "done" else 1
         if args.verb == "export":
             return _export(client, args)
+        if args.verb == "results":
+            return _results(client, args)
         suffix = {"pause": keys.CAMPAIGN_PAUSE, "resume": keys.CAMPAIGN_RESUME, "abort": keys.CAMPAIGN_ABORT}[args.verb]
         request = CampaignAbort(campaign=args.campaign) if args.verb == "abort" else CampaignRef(campaign=args.campaign)
         info = client.call(suffix, request, CampaignInfo, timeout=max(args.timeout, 35.0))
@@ -390,12 +513,40 @@ def _export(client: Client, args: argparse.Namespace) -> int:
     return 0
 
 
+def _results(client: Client, args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from calsvc.bus import keys
+    from calsvc.bus.messages import CampaignResults, ResultsRequest
+
+    res = client.call(keys.CAMPAIGN_RESULTS, ResultsRequest(campaign=args.campaign), CampaignResults)
+    if args.json:
+        _print_json(res)
+        return 0
+    print_summary(res.campaign, Console())
+    shown = [p for p in res.poses if args.poses or p.status == "skipped"]
+    for pose in shown:
+        where = pose.set + (f"/{pose.region}" if pose.region else "")
+        print(f"pose {pose.idx:4d} {where:16s} {pose.status:9s} {pose.reason}".rstrip())
+    report = res.report or {}
+    if "identifiable" in report:
+        print(f"{report['identifiable']} of {report.get('candidates', '?')} parameters identifiable, "
+              f"condition number {report.get('condition_number', float('nan')):.3g}")
+    for warning in report.get("warnings", []):
+        print(f"warning: {warning}")
+    return 0
+
+
 def _export_offline(args: argparse.Namespace) -> int:
-    from calsvc.campaign.journal import Journal, export
+    """Export from a journal file, opened read-only: the file is never written, whatever it holds."""
+    from calsvc.campaign.journal import Journal, JournalCorrupt, JournalError, export
 
     if not args.journal.exists():
         raise UsageError(f"{args.journal}: no such journal")
-    journal = Journal(args.journal)
+    try:
+        journal = Journal(args.journal, readonly=True)
+    except JournalError as exc:
+        raise UsageError(str(exc)) from None
     try:
         rows = journal.campaigns(args.cell)
         if not rows:
@@ -403,7 +554,12 @@ def _export_offline(args: argparse.Namespace) -> int:
         cid = args.campaign or rows[-1].id
         if journal.campaign(cid) is None:
             raise UsageError(f"{args.journal}: no campaign {cid!r}")
+        for pose_set in ("calibration", "validation"):  # every row checked before any file is written
+            journal.observations(cid, pose_set, args.instrument)
         written = export(journal, cid, args.out, args.instrument)
+    except JournalCorrupt as exc:
+        print(f"calsvc campaign: error: {exc}", file=sys.stderr)
+        return 1
     finally:
         journal.close()
     if args.json:
@@ -444,7 +600,7 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
             changed.set()
 
     sub = session.declare_subscriber(keys.key(cell, keys.PROGRESS), on_progress)
-    console = Console(stderr=as_json or quiet)
+    console = Console(stderr=as_json or quiet, soft_wrap=True)  # a pipe gets whole lines, never wrapped
 
     def status() -> CampaignInfo:
         return call(session, keys.key(cell, keys.CAMPAIGN_STATUS), CampaignRef(campaign=campaign), CampaignInfo,
@@ -456,6 +612,8 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
                       TextColumn("{task.fields[figures]}"), TimeElapsedColumn(), console=console,
                       disable=as_json or quiet) as bar:
             task = bar.add_task(campaign, total=info.total, completed=info.measured + info.skipped, figures="")
+            plain = not as_json and not quiet and not console.is_terminal  # a pipe: one line per state change
+            shown = ""
             while info.status not in FINAL and not (until_paused and info.status == "paused"):
                 changed.wait(1.0)
                 changed.clear()
@@ -470,6 +628,10 @@ def watch(session: Any, cell: str, campaign: str, as_json: bool, timeout: float 
                     info = status()
                     if info.status == "paused" and not as_json:
                         bar.update(task, description=f"{campaign} paused: {info.reason}")
+                if plain and msgs and f"{msgs[-1].status} {msgs[-1].reason}" != shown:
+                    shown = f"{msgs[-1].status} {msgs[-1].reason}"
+                    print(f"{campaign} {msgs[-1].status} {msgs[-1].done}/{msgs[-1].total}"
+                          + (f" ({msgs[-1].reason})" if msgs[-1].reason else ""), flush=True)
         if as_json and (not printed or printed[-1] != info.status):  # ended before any publication came
             after = {s: ph["after"] for s, ph in info.statistics.items()} if info.statistics else None
             print(ProgressMsg(campaign=info.id, status=info.status, reason=info.reason, total=info.total,
@@ -486,10 +648,14 @@ def _figures(msg: Any) -> str:
     parts = []  # mean/max position error
     if msg.live_error is not None:
         e = msg.live_error
-        parts.append(f"nominal {e.mean * 1e3:.3f}/{e.max * 1e3:.2f} mm")
+        parts.append(f"nominal-model error mean/max {e.mean * 1e3:.3f}/{e.max * 1e3:.2f} mm")
     if msg.after:
-        st = msg.after.get("validation") or next(iter(msg.after.values()))
-        parts.append(f"after {st.mean * 1e3:.3f}/{st.max * 1e3:.2f} mm")
+        name = "validation" if "validation" in msg.after else next(iter(msg.after))
+        st = msg.after[name]
+        parts.append(f"after ({name}) {st.mean * 1e3:.3f}/{st.max * 1e3:.2f} mm")
+        if "verification" in msg.after:
+            v = msg.after["verification"]
+            parts.append(f"verified {v.mean * 1e3:.3f}/{v.max * 1e3:.2f} mm")
     if msg.skipped:
         parts.append(f"{msg.skipped} skipped")
     return "  ".join(parts)
@@ -499,7 +665,10 @@ def print_summary(info: Any, console: Any) -> None:
     from rich.table import Table
 
     console.print(f"campaign {info.id}: {info.status}" + (f" ({info.reason})" if info.reason else "")
-                  + f"; {info.measured} measured, {info.skipped} skipped of {info.total}")
+                  + f"; {info.measured} measured, {info.skipped} skipped of {info.total}", markup=False,
+                  highlight=False)
+    for reason, n in info.skip_reasons.items():
+        console.print(f"  skipped {n}: {reason}", markup=False, highlight=False)
     if info.statistics:
         table = Table(title="position error (mm)")
         for col in ("set", "", "mean", "RMS", "max", "std", "n"):
@@ -514,18 +683,38 @@ def print_summary(info: Any, console: Any) -> None:
                               *(f"{v * 1e3:.4f}" for v in (st.mean, st.rms, st.max, st.std)), str(st.count))
         console.print(table)
     if info.result_dir:
-        console.print(f"results: {info.result_dir}")
+        console.print(f"results: {info.result_dir}", markup=False, highlight=False)
 
 
 # --- demo ---------------------------------------------------------------------------------------
 def run_demo(args: argparse.Namespace) -> int:
-    if args.faults is not None:
-        return _run_fault_demo(args)
+    """The demos; a temporary state dir is removed at the end (also on Ctrl-C) unless --keep."""
+    import shutil
+    import tempfile
+
+    temporary = args.state_dir is None
+    if temporary:
+        args.state_dir = Path(tempfile.mkdtemp(prefix=f"calsvc-demo-{args.cell}-"))
+    code = 1
+    try:
+        code = _run_fault_demo(args) if args.faults is not None else _run_demo(args)
+        return code
+    finally:
+        if temporary:
+            if args.keep:
+                print(f"state dir kept: {args.state_dir}", file=sys.stderr)
+            else:
+                shutil.rmtree(args.state_dir, ignore_errors=True)
+                if code == 0:  # an error stays the one line it is
+                    print(f"removed the temporary state dir {args.state_dir} (--keep keeps it)", file=sys.stderr)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
     from calsvc.demo import DemoError, run
 
     try:
         if args.cell == "motta":
-            if args.full_pose or args.poses is not None:
+            if args.full_pose or args.poses is not None or args.random_poses:
                 raise UsageError("--full-pose and --poses are options of the ENSTA cells (--cell ensta-ur10e)")
             result = run(seed=args.seed, validation=args.validation, state_dir=args.state_dir,
                          as_json=args.json, force_sim=args.sim)
@@ -536,7 +725,7 @@ def run_demo(args: argparse.Namespace) -> int:
                 raise UsageError("--sim is an option of the motta demo; the ENSTA cells always run on emulators")
             result = demo_ensta.run(args.cell, seed=args.seed, calibration=args.poses, validation=args.validation,
                                     state_dir=args.state_dir, as_json=args.json, full_pose=args.full_pose,
-                                    repeats=args.repeats)
+                                    repeats=args.repeats, design=not args.random_poses)
     except DemoError as exc:
         print(f"calsvc demo: error: {exc}", file=sys.stderr)
         return 1

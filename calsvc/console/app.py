@@ -14,12 +14,13 @@ Routes (every one but /login and /static needs a signed-in session):
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import logging
+import re
 import secrets
 import tempfile
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +57,8 @@ from calsvc.console.users import User, UsersFileError, load_users, verify_passwo
 log = logging.getLogger("calsvc.console")
 STATIC = Path(__file__).with_name("static")
 KEEPALIVE = 15.0  # seconds between SSE comments on a quiet stream
+USERS_CHECK = 2.0  # seconds between looks at the users file
+LOCK_FAILURES, LOCK_WINDOW = 5, 60.0  # failed sign-ins of one name that lock it for the rest of the window
 HTTP_OF = {"bad_request": 400, "invalid": 400, "not_found": 404, "conflict": 409, "unavailable": 503,
            "failed": 502, "no_reply": 504}
 CSP = ("default-src 'self'; img-src 'self' data:; script-src 'self'; style-src 'self'; connect-src 'self'; "
@@ -83,7 +86,30 @@ class Console:
 
     def __post_init__(self) -> None:
         self.sessions = Sessions()
+        self.failures: dict[str, list[float]] = {}  # user name -> times of failed sign-ins
+        self._checked = 0.0
         self.reload_users()
+
+    def check_users(self) -> None:
+        """At most every USERS_CHECK seconds: pick up changes of the users file."""
+        now = time.monotonic()
+        if now - self._checked >= USERS_CHECK:
+            self._checked = now
+            self.reload_users()
+
+    def locked(self, name: str) -> bool:
+        """Too many failed sign-ins for this name lately (LOCK_FAILURES within LOCK_WINDOW s)."""
+        now = time.monotonic()
+        recent = [t for t in self.failures.get(name, []) if now - t < LOCK_WINDOW]
+        self.failures[name] = recent
+        if not recent:
+            self.failures.pop(name, None)
+        return len(recent) >= LOCK_FAILURES
+
+    def failed(self, name: str) -> None:
+        if len(self.failures) > 10000:  # names are attacker-chosen: bound the table
+            self.failures.clear()
+        self.failures.setdefault(name, []).append(time.monotonic())
 
     def reload_users(self) -> None:
         """Re-read the users file when it changed; a removed user or a changed role signs out."""
@@ -113,7 +139,9 @@ def _console(request: Request) -> Console:
 
 
 def _session(request: Request) -> Session | None:
-    return _console(request).sessions.get(request.cookies.get(COOKIE))
+    console = _console(request)
+    console.check_users()
+    return console.sessions.get(request.cookies.get(COOKIE))
 
 
 def _origin_ok(request: Request) -> bool:
@@ -217,13 +245,19 @@ async def login_post(request: Request) -> Response:
         return _login_page(request, "the sign-in form expired; try again", 403, next_url)
     await anyio.to_thread.run_sync(console.reload_users)
     assert console.users is not None
-    user = console.users.get(form.get("user", ""))
+    name = form.get("user", "")[:64]
+    if console.locked(name):
+        log.warning("sign-in of %r refused: %d failures within %g s", name, LOCK_FAILURES, LOCK_WINDOW)
+        return _login_page(request, f"too many failed sign-ins for {name}: wait a minute", 429, next_url)
+    user = console.users.get(name)
     password = form.get("password", "")
     ok = await anyio.to_thread.run_sync(lambda: verify_password(user, password))
     if not ok or user is None:
+        console.failed(name)
         await asyncio.sleep(0.5)
-        log.warning("sign-in refused for %r", form.get("user", "")[:64])
+        log.warning("sign-in refused for %r", name)
         return _login_page(request, "wrong user name or password", 401, next_url)
+    console.failures.pop(name, None)
     sid, _session = console.sessions.create(user.name, user.role)
     log.info("%s signed in (%s)", user.name, user.role)
     response = RedirectResponse(next_url, status_code=303)
@@ -286,8 +320,9 @@ async def results_page(request: Request, session: Session) -> Response:
         note = (f"the result directory {info.result_dir} is on the daemon's host and not reachable from the console's; "
                 "run the console on the cell PC (or mount the state directory at the same path) for the report and "
                 "downloads")
-    stats = statistics_table(res.report) if res.report and "statistics" in res.report else ""
     report = f"/cells/{cell}/campaigns/{cid}/report.html" if reachable is not None else None
+    # Without the report (its first table is this one), the statistics the daemon sent over the bus.
+    stats = statistics_table(res.report) if report is None and res.report and "statistics" in res.report else ""
     return HTMLResponse(pages.results(session, cell, info, files, report, note, stats))
 
 
@@ -327,6 +362,21 @@ async def result_file(request: Request) -> Response:
     if path is None:
         return PlainTextResponse(f"campaign {cid}: {name} is not available here", status_code=404)
     return FileResponse(path, media_type=FILES[name], filename=f"{cid}-{name}")
+
+
+FIGURE = re.compile(r"^report-[a-z0-9-]+\.png$")
+
+
+async def report_figure(request: Request) -> Response:
+    """A figure of a rendered report (its caption links the PNG beside the HTML)."""
+    if _session(request) is None:
+        return PlainTextResponse("sign in first", status_code=401)
+    cell, cid, name = (_name(request.path_params["cell"]), _name(request.path_params["campaign"]),
+                       request.path_params["name"])
+    path = _console(request).reports.cache / cell / cid / name
+    if not FIGURE.match(name) or not path.is_file():
+        return PlainTextResponse(f"no such figure: {name}", status_code=404)
+    return FileResponse(path, media_type="image/png")
 
 
 # --- JSON API -----------------------------------------------------------------------------------
@@ -370,12 +420,15 @@ async def api_campaign(request: Request) -> Response:
 
 
 def start_request(form: dict[str, Any]) -> StartRequest:
-    """The campaign request of the start form, through the CLI's own builder (same checks, same errors)."""
-    from calsvc.cli.main import UsageError
+    """The campaign request of the start form: the form becomes ``calsvc campaign start`` arguments,
+    parsed by the CLI's own parser and built by its own builder (the same checks, the same errors)."""
+    from calsvc.cli.main import UsageError, build_parser
     from calsvc.cli.service import start_request as cli_start_request
 
-    def integer(name: str, default: int) -> int:
+    def integer(name: str, default: int | None) -> int | None:
         value = form.get(name, default)
+        if value is None or value == "":
+            return default
         if isinstance(value, bool) or not isinstance(value, int | str):
             raise HttpError(400, f"{name}: must be an integer")
         try:
@@ -386,25 +439,30 @@ def start_request(form: dict[str, Any]) -> StartRequest:
     plan = form.get("plan", "motta")
     if plan not in ("motta", "random", "file"):
         raise HttpError(400, f"plan: must be motta, random or file, not {plan!r}")
-    count, validation, seed = integer("count", 100), integer("validation", 30), integer("seed", 0)
-    if count < 1 and plan == "random":
-        raise HttpError(400, "count: at least one pose")
-    if validation < 0:
-        raise HttpError(400, "validation: 0 or more poses")
+    argv = ["campaign", "start", "--plan", plan]
+    for name, flag, default in (("count", "--count", 100), ("validation", "--validation", 30), ("seed", "--seed", 0),
+                                ("verify", "--verify", 0), ("iso9283", "--iso9283", None)):
+        value = integer(name, default)
+        if value is not None:
+            argv += [flag, str(value)]
+    if not form.get("identify", True):
+        argv.append("--no-identify")
     with tempfile.TemporaryDirectory(prefix="calsvc-console-") as tmp:
-        poses = None
-        if plan == "file":
-            text, filename = form.get("poses_csv"), str(form.get("poses_name") or "poses.csv")
-            if not isinstance(text, str) or not text.strip():
-                raise HttpError(400, "plan file: choose a pose file (CSV q1..qN[,set][,region])")
-            poses = Path(tmp) / (Path(filename).name or "poses.csv")
-            poses.write_text(text)
-        args = argparse.Namespace(plan=plan, poses=poses, count=count, validation=validation, seed=seed,
-                                  no_identify=not bool(form.get("identify", True)))
+        for field, flag, what in (("poses", "--poses", "pose file (CSV q1..qN[,set][,region])"),
+                                  ("targets", "--targets", "targets file (CSV x,y,z[,qx,qy,qz,qw][,region])")):
+            text, filename = form.get(f"{field}_csv"), str(form.get(f"{field}_name") or f"{field}.csv")
+            if field == "poses" and plan == "file" and (not isinstance(text, str) or not text.strip()):
+                raise HttpError(400, f"plan file: choose a {what}")
+            if isinstance(text, str) and text.strip() and (field == "targets" or plan == "file"):
+                path = Path(tmp) / field / (Path(filename).name or f"{field}.csv")
+                path.parent.mkdir()
+                path.write_text(text)
+                argv += [flag, str(path)]
+        args = build_parser(argv).parse_args(argv)
         try:
             request = cli_start_request(args)
         except UsageError as exc:
-            raise HttpError(400, str(exc).replace(f"{tmp}/", "")) from None
+            raise HttpError(400, re.sub(re.escape(tmp) + r"/\w+/", "", str(exc))) from None
         except ValidationError as exc:
             err = exc.errors()[0]
             raise HttpError(400, f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}") from None
@@ -495,9 +553,15 @@ async def events(request: Request) -> Response:
                 except TimeoutError:
                     yield ": keepalive\n\n"
                     continue
-                if event is DROPPED:
+                # Whatever else is queued goes out in the same write: fewer, larger writes under load.
+                batch = [event]
+                while not sub.queue.empty() and len(batch) < 64:
+                    batch.append(sub.queue.get_nowait())
+                chunk = "".join(f"event: {e.kind}\ndata: {e.data}\n\n" for e in batch if e is not DROPPED)
+                if chunk:
+                    yield chunk
+                if DROPPED in batch:
                     return
-                yield f"event: {event.kind}\ndata: {event.data}\n\n"
         finally:
             hub.unsubscribe(sub)
 
@@ -544,7 +608,7 @@ def build_app(console: Console) -> Starlette:
         Route("/logout", logout, methods=["POST"]), Route("/healthz", health),
         Route("/", cells_page), Route(cell, campaigns_page), Route(one, campaign_page),
         Route(one + "/results", results_page), Route(one + "/report.html", report_html),
-        Route(one + "/files/{name}", result_file),
+        Route(one + "/files/{name}", result_file), Route(one + "/{name}", report_figure),
         Route("/api/cells", api_cells), Route("/api" + cell + "/campaigns", api_campaigns, methods=["GET"]),
         Route("/api" + cell + "/campaigns", api_start, methods=["POST"]),
         Route("/api" + one, api_campaign), Route("/api" + one + "/{verb}", api_control, methods=["POST"]),

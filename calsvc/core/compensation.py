@@ -1,8 +1,9 @@
 """Compensation: turning an identified model into targets a real controller can use.
 
 - :func:`corrected_joints` — joint targets from inverse kinematics on the *calibrated* model: send
-  them as joint moves and the real robot puts its tool where it is wanted (with a compliant
-  calibration, the command is the IK solution minus the joint deflection it will suffer);
+  them as joint moves and the real robot puts its tool where it is wanted (with joint compliance
+  or cyclic joint errors in the model, the command is the IK solution minus the joint error it
+  will suffer: ``CompensationModel.deflection``, e.g. :meth:`calsvc.core.calibrated.CalibratedModel.joint_error`);
 - :func:`filtered_targets` — for controllers that take Cartesian targets and solve them with
   their own (nominal) model: the pose to send so that the real robot arrives at the desired one.
   Fixed-point iteration ``target' <- target' + (desired - calibrated_fk(nominal_ik(target')))``
@@ -156,7 +157,9 @@ def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | No
     q = model.commands_for(res.q)
     reached = model.real_tools(q)
     residual = np.linalg.norm(reached[:, :3, 3] - _position(t), axis=1)
-    return Compensated(q, t, residual, res.converged, res.seed_index)
+    # The command for a deflecting joint differs from the IK solution: it too must be in range.
+    ok = res.converged & model.calibrated.within_limits(q)
+    return Compensated(q, t, residual, ok, res.seed_index)
 
 
 def filtered_targets(

@@ -13,8 +13,9 @@ Levels, from the simplest (each contains the one before):
 :func:`select_model` fits every level on all the poses with :func:`calsvc.core.identify.calibrate`
 and scores it by k-fold cross-validation split by pose (every row of a pose in the same fold).
 The folds are not refitted from scratch: each fold's fit is the Gauss-Newton step from the
-all-pose solution on the other folds' rows (the linearised k-fold estimate, exact for a linear
-model and within a few per cent here, where the errors are small). The chosen level is the
+all-pose solution on the other folds' rows, with the fit's own data weights (stated sigma x the
+noise scale it estimated) and prior rows (the MAP fit): the linearised k-fold estimate, exact
+for a linear model and within 10 % of refitting each fold in the tests. The chosen level is the
 simplest whose CV RMS is within one standard error of the best (the one-standard-error rule);
 when that is ``nominal``, calibration did not help and the result says so.
 """
@@ -32,7 +33,7 @@ from calsvc.core.chain import SerialChain
 from calsvc.core.compliance import CompliantErrorModel
 from calsvc.core.cyclic import CyclicErrorModel
 from calsvc.core.errormodel import ErrorModel
-from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate
+from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate, initial_base
 from calsvc.core.levels import DESCRIPTIONS, GEOMETRIC_LEVELS, LEVELS
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
@@ -82,13 +83,30 @@ def level_free(level: str, names: Sequence[str], chain: SerialChain, free: tuple
     return tuple(allowed)
 
 
+LEVEL_PRIORS: dict[str, float] = {"compliance": 5e-6, "cyclic": 0.5e-3}
+"""Prior 1-sigma of the non-geometric groups, unless the options' priors set them: joint compliance
+5e-6 rad/(N m) (industrial arms: 1e-7 to a few 1e-6 on the main axes), cyclic joint-error
+coefficients 0.5 mrad (reducer catalogues: transmission error within about 1 arcmin, 0.29 mrad)."""
+
+
+def level_options(options: IdentifyOptions) -> IdentifyOptions:
+    """The options with the non-geometric groups' default priors added (for a MAP fit)."""
+    priors = options.priors
+    if priors is None:
+        return options
+    for group, sigma in LEVEL_PRIORS.items():
+        if group not in priors.groups:
+            priors = priors.with_group(group, sigma)
+    return replace(options, priors=priors)
+
+
 def fit_level(
     level: str, chain: SerialChain, observations: Observations, validation: Observations | None = None,
     marker0: Mapping[str, Array] | None = None, base0: Array | None = None,
     options: IdentifyOptions | None = None, torques: Callable[[Array], Array] | None = None,
 ) -> CalibrationResult:
     """:func:`calibrate` at one model level."""
-    opts = options or IdentifyOptions()
+    opts = level_options(options or IdentifyOptions())
     starts = dict(marker0 or {})
     factory = level_model_factory(level, chain, observations, starts, torques)
     names = factory(np.eye(4)).names
@@ -174,29 +192,58 @@ def _weights(obs: Observations, options: IdentifyOptions) -> Array:
     return result
 
 
+def _fit_weights(result: CalibrationResult, obs: Observations, options: IdentifyOptions) -> Array:
+    """The data weights of the fit: 1 / (stated sigma x the noise scale the fit estimated)."""
+    w = _weights(obs, options)
+    noise = result.noise
+    if noise is None:
+        return w
+    pos = noise.ratio if noise.stated_sigma > 0 else 1.0
+    ang = (noise.angular_sigma / noise.stated_angular_sigma
+           if noise.angular_sigma is not None and noise.stated_angular_sigma else 1.0)
+    scale = np.tile(np.r_[np.full(3, pos), np.full(3, ang)], obs.rows) if obs.full_pose else np.full(w.size, pos)
+    result_w: Array = w / scale
+    return result_w
+
+
+def _prior_precision(result: CalibrationResult, active: list[int]) -> Array:
+    """1 / prior sigma^2 of the active parameters (0 for free ones): the MAP fit's prior rows."""
+    model = result.model
+    if result.priors is None:
+        return np.zeros(len(active))
+    sigma = np.asarray(result.priors.sigmas(model.names, model.prior_groups(), model.kinds()), dtype=float)[active]
+    out: Array = np.where(np.isfinite(sigma), 1.0 / np.where(np.isfinite(sigma), sigma, 1.0) ** 2, 0.0)
+    return out
+
+
 def linearised_cv(
     result: CalibrationResult, obs: Observations, fold: np.ndarray, options: IdentifyOptions,
 ) -> list[float]:
     """Held-out RMS position error (m) per fold, each fold predicted by the Gauss-Newton refit on the others.
 
     ``fold`` is each row's fold index (rows of one pose share it). The refit starts at the
-    all-pose solution and moves its identified parameters only.
+    all-pose solution and moves the parameters the fit identified, with the fit's own weights:
+    its data weights (stated sigma x estimated noise scale) and its prior rows (MAP).
     """
     model, x = result.model, result.x
-    kept = list(result.identifiability.kept)
+    index = {n: i for i, n in enumerate(model.names)}
+    active = [index[p.name] for p in result.parameters]
     angular = 1.0 if obs.full_pose else 0.0
     r, jac = model.residuals_and_jacobian(x, obs, angular)
     per_row = 6 if obs.full_pose else 3
-    w = _weights(obs, options)
+    w = _fit_weights(result, obs, options)
     rw = r * w
-    jw = jac[:, kept] * w[:, None]
-    scale = np.linalg.norm(jw, axis=0)
+    jw = jac[:, active] * w[:, None]
+    prior = _prior_precision(result, active)
+    scale = np.sqrt(np.sum(jw**2, axis=0) + prior)
     scale = np.where(scale > 0, scale, 1.0)
     js = jw / scale
+    ps = prior / scale**2  # the prior's precision in the scaled parameters
+    pg = prior * x[active] / scale  # and its gradient at the solution
     row_of = np.repeat(np.arange(obs.rows), per_row)
     position = np.tile(np.arange(per_row) < 3, obs.rows)
-    a_all = js.T @ js
-    g_all = js.T @ rw
+    a_all = js.T @ js + np.diag(ps)
+    g_all = js.T @ rw + pg
     out: list[float] = []
     for f in np.unique(fold):
         held = fold[row_of] == f
@@ -211,7 +258,7 @@ def linearised_cv(
             continue
         # Held-out position errors after the step, unweighted (metres).
         sel = held & position
-        e = r[sel] + jac[np.ix_(sel, kept)] @ (step / scale)
+        e = r[sel] + jac[np.ix_(sel, active)] @ (step / scale)
         out.append(float(np.sqrt(np.mean(np.sum(e.reshape(-1, 3) ** 2, axis=1)))))
     return out
 
@@ -258,6 +305,8 @@ def select_model(
         raise ValueError(f"unknown model levels {unknown}; levels: {', '.join(LEVELS)}")
     ordered = [lv for lv in LEVELS if lv in levels]
     obs = observations
+    if base0 is None:  # one registration for every level
+        base0 = initial_base(chain, obs, dict(marker0 or {}))
     fold = pose_folds(obs.pose, folds, seed)
     k = len(np.unique(fold))
     fits: dict[str, CalibrationResult] = {}
@@ -294,7 +343,7 @@ def select_model(
             se = float(np.std(arr, ddof=1) / np.sqrt(len(arr))) if len(arr) > 1 else 0.0
         else:
             cv = se = float("inf")
-        scores.append(LevelScore(level, fit.identifiability.rank, cv, se, per_fold, _rms_error(fit, clean), fit,
+        scores.append(LevelScore(level, len(fit.parameters), cv, se, per_fold, _rms_error(fit, clean), fit,
                                  notes.get(level, "")))
     chosen = choose(scores)
     selection = Selection(chosen, scores, k, time.perf_counter() - started)
@@ -321,3 +370,27 @@ def selection_warnings(selection: Selection, obs: Observations, validation: Obse
             out.append(f"validation RMS after calibration ({st['after'].rms * 1e3:.3f} mm) is worse than before "
                        f"({st['before'].rms * 1e3:.3f} mm): the model does not generalise to the validation poses")
     return out
+
+
+def identify(
+    level: str,
+    chain: SerialChain,
+    observations: Observations,
+    validation: Observations | None = None,
+    marker0: Mapping[str, Array] | None = None,
+    base0: Array | None = None,
+    options: IdentifyOptions | None = None,
+    torques: Callable[[Array], Array] | None = None,
+    folds: int = 5,
+) -> tuple[CalibrationResult, Selection | None]:
+    """One level's calibration, or (``level='auto'``) the level chosen by :func:`select_model`.
+
+    With ``auto`` the selection's warnings are added to the result's.
+    """
+    if level == "auto":
+        selection = select_model(chain, observations, validation, marker0, base0=base0, options=options,
+                                 torques=torques, folds=folds)
+        result = selection.result
+        result.warnings.extend(w for w in selection.warnings if w not in result.warnings)
+        return result, selection
+    return fit_level(level, chain, observations, validation, marker0, base0, options=options, torques=torques), None

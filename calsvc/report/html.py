@@ -53,20 +53,63 @@ def statistics_table(report: dict[str, Any]) -> str:
                                       "residual": "model residual"}}.get(pose_set, {}).get(phase, phase)
             rows.append([html.escape(pose_set), label, *(f"{st[k] * MM:.4f}" for k in ("mean", "rms", "max", "std")),
                          str(st["count"])])
+    for pose_set, phases in (report.get("orientation_statistics") or {}).items():
+        for phase in ("before", "after"):
+            st = phases[phase]
+            rows.append([html.escape(pose_set) + " (orientation, mrad)", phase,
+                         *(f"{st[k] * MM:.4f}" for k in ("mean", "rms", "max", "std")), str(st["count"])])
     return _table(["set", "", "mean (mm)", "RMS (mm)", "max (mm)", "std (mm)", "n"], rows, numeric_from=2)
 
 
 def _value(value: float, unit: str) -> str:
+    if unit == "rad/(N m)":  # joint compliance
+        return f"{value * 1e6:+.4f} µrad/(N m)"
     return f"{value * MM:+.4f} mm" if unit == "m" else f"{value * MM:+.4f} mrad"
 
 
+def model_level_section(report: dict[str, Any]) -> str:
+    """The model level and, when chosen by cross-validation, the table of every level."""
+    level = report.get("model_level")
+    if level is None:
+        return ""
+    sel = report.get("model_selection")
+    if sel is None:
+        return f"<h2>Model</h2><p>Model level <b>{html.escape(str(level))}</b> (given, not cross-validated).</p>"
+    rows = []
+    for lv in sel["levels"]:
+        def mm(v: float | None) -> str:
+            return "–" if v is None else f"{v * MM:.4f}"
+        mark = "chosen" if lv["level"] == sel["chosen"] else html.escape(lv.get("note", ""))
+        rows.append([html.escape(lv["level"]), html.escape(lv["description"]), str(lv["parameters"]),
+                     mm(lv["cv_rms"]), mm(lv["cv_se"]), mm(lv["fit_rms"]), mark])
+    text = (f"<p>Level <b>{html.escape(sel['chosen'])}</b>, chosen by {sel['folds']}-fold cross-validation split "
+            f"by pose: the {html.escape(sel['rule'])}.</p>")
+    if not sel.get("calibration_helped", True):
+        text += "<p class='warn'>No model level beats the nominal model in cross-validation.</p>"
+    return "<h2>Model</h2>" + text + _table(["level", "", "parameters", "CV RMS (mm)", "± s.e. (mm)", "fit RMS (mm)",
+                                              ""], rows, numeric_from=2)
+
+
 def parameter_table(report: dict[str, Any]) -> str:
+    """Value, posterior sigma, prior sigma and the share of information from the data, per parameter;
+    then the identifiable parameters held at nominal because the data did not determine them."""
     rows = []
     for p in report["parameters"]:
         ratio = abs(p["value"]) / p["std"] if p["std"] > 0 else float("inf")
+        prior = p.get("prior_std")
         rows.append([html.escape(p["name"]), _value(p["value"], p["unit"]),
-                     _value(p["std"], p["unit"]).lstrip("+"), f"{ratio:.1f}"])
-    return _table(["parameter", "value", "standard error", "|value| / σ"], rows)
+                     _value(p["std"], p["unit"]).lstrip("+"),
+                     "free" if prior is None else _value(prior, p["unit"]).lstrip("+"),
+                     f"{100 * p.get('information', 1.0):.0f} %", f"{ratio:.1f}"])
+    table = _table(["parameter", "value", "posterior σ", "prior σ", "from the data", "|value| / σ"], rows)
+    held = report.get("held_at_nominal") or []
+    if held:
+        hrows = [[html.escape(h["name"]), _value(h["prior_std"], h["unit"]).lstrip("+"),
+                  f"{100 * h['information']:.0f} %"] for h in held]
+        table += ("<p>Identifiable, but most of their information would come from the prior: held at the "
+                  "nominal value and not written into the URDFs.</p>"
+                  + _table(["held at nominal", "prior σ", "from the data"], hrows))
+    return table
 
 
 def correlation_table(report: dict[str, Any]) -> str:
@@ -98,11 +141,27 @@ def _header(data: ResultData) -> str:
     facts = [("result directory", str(data.directory)), ("robot", data.robot), ("tip frame", str(r.get("tip", ""))),
              ("markers", ", ".join(r.get("markers", {})) or "—"), ("model source", str(r.get("model_source", "—"))),
              ("per-pose errors", data.errors_source), ("reduced χ²", f"{r.get('reduced_chi2', float('nan')):.3g}"),
-             ("outliers", str(r.get("outliers", 0))), ("generated", when)]
+             ("outliers", _outlier_text(r)), ("noise", _noise_text(r)), ("generated", when)]
     if "campaign" in r:
         facts.insert(1, ("campaign", f"{r['campaign']} (cell {r.get('cell', '?')})"))
     rows = [[html.escape(k), html.escape(v)] for k, v in facts]
     return _table(None, rows, numeric_from=9)
+
+
+def _outlier_text(r: dict[str, Any]) -> str:
+    poses = r.get("outlier_poses") or {}
+    parts = [f"{label}: poses {', '.join(str(p) for p in ids)}" for label, ids in poses.items() if ids]
+    return "; ".join(parts) if parts else str(r.get("outliers", 0))
+
+
+def _noise_text(r: dict[str, Any]) -> str:
+    n = r.get("noise")
+    if not n:
+        return "—"
+    text = f"stated {n['stated_sigma'] * 1e6:.3g} µm, residuals {n['sigma'] * 1e6:.3g} µm"
+    if n.get("angular_sigma") is not None:
+        text += f"; stated {n['stated_angular_sigma'] * MM:.3g} mrad, residuals {n['angular_sigma'] * MM:.3g} mrad"
+    return text
 
 
 def _figure_html(spec: FigureSpec, png: bytes, file_name: str) -> str:
@@ -138,8 +197,12 @@ def render_report(data: ResultData, out: Path | str,
     body += [f"<p class='warn'>warning: {html.escape(w)}</p>" for w in report.get("warnings", [])]
     body += [f"<p class='note'>note: {html.escape(n)}</p>" for n in data.notes]
     body += ["<h2>Accuracy</h2>", statistics_table(report), figures.get("summary", "")]
+    if report.get("skipped"):  # a daemon campaign: the poses of its plan that were not measured, and why
+        body += ["<h3>Skipped poses</h3>", _table(["reason", "poses"], [
+            [html.escape(str(reason)), str(int(n))] for reason, n in report["skipped"].items()])]
     for slug in ("histograms", "per-pose", "workspace"):
         body.append(figures.get(slug, ""))
+    body.append(model_level_section(report))
     body.append(verification.section(data, figures.get("verification", "")))
     body += ["<h2>Parameters</h2>", parameter_table(report), figures.get("parameters", ""),
              "<h3>Strong correlations</h3>", correlation_table(report),

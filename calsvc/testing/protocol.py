@@ -97,6 +97,18 @@ class ScriptedTransport(_Script):
         super().__init__(exchanges, chunk)
         self.closes = closes
         self.closed = self.finished = False
+        self.opens = self.closings = 0
+
+    def connector(self) -> Callable[..., ScriptedTransport]:
+        """A ``connect()`` that reopens this same script: one script spans the driver's reconnections
+        (``opens`` and ``closings`` count them; answers not yet read are lost with the connection)."""
+
+        def connect(*_args: object) -> ScriptedTransport:
+            self.opens += 1
+            self.closed = False
+            return self
+
+        return connect
 
     def send(self, data: bytes) -> None:
         if self.closed:
@@ -117,6 +129,9 @@ class ScriptedTransport(_Script):
         self.finished = True
 
     def close(self) -> None:
+        if not self.closed:
+            self.closings += 1
+            self.readable.clear()
         self.closed = True
 
 
@@ -167,8 +182,8 @@ class Connections:
         return self.scripts[self.opened - 1]
 
     def consumed(self) -> bool:
-        """Every scripted byte written and every answer read."""
-        return not (self._expect or self.exchanges or self.readable)
+        """Every scripted connection opened and all of each used."""
+        return self.opened == len(self.scripts) and all(script.consumed() for script in self.scripts)
 
     def check_consumed(self) -> None:
         if self.opened < len(self.scripts):

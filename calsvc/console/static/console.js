@@ -152,9 +152,11 @@ function campaignsPage() {
       ev.preventDefault();
       const f = new FormData(form);
       const payload = {plan: f.get("plan"), count: f.get("count"), validation: f.get("validation"),
-                       seed: f.get("seed"), name: f.get("name"), identify: form.identify.checked};
-      const file = form.poses.files[0];
+                       seed: f.get("seed"), verify: f.get("verify"), iso9283: f.get("iso9283"), name: f.get("name"),
+                       identify: form.identify.checked};
+      const file = form.poses.files[0], targets = form.targets.files[0];
       if (payload.plan === "file" && file) { payload.poses_csv = await file.text(); payload.poses_name = file.name; }
+      if (targets) { payload.targets_csv = await targets.text(); payload.targets_name = targets.name; }
       const button = document.getElementById("start");
       button.disabled = true;
       try {
@@ -174,7 +176,7 @@ function campaignsPage() {
 const FINAL = ["done", "aborted", "failed"];
 
 function chart(svg, points, after) {
-  const W = 800, H = 260, L = 60, R = 20, T = 15, B = 35;
+  const W = 800, H = 290, L = 60, R = 20, T = 10, B = 62;  // legend under the axis
   const pts = points.filter((p) => p.live_error);
   const total = Math.max(1, ...points.map((p) => p.total || 0));
   const afterVals = after ? Object.values(after).flatMap((s) => [s.mean, s.max]) : [];
@@ -191,20 +193,21 @@ function chart(svg, points, after) {
   }
   nodes.push(s("text", {x: 14, y: T + (H - T - B) / 2, class: "axis", transform: `rotate(-90 14 ${T + (H - T - B) / 2})`,
                         "text-anchor": "middle"}, "error (mm)"),
-             s("text", {x: L + (W - L - R) / 2, y: H - 6, class: "axis", "text-anchor": "middle"}, `poses done (of ${total})`));
+             s("text", {x: L + (W - L - R) / 2, y: H - B + 30, class: "axis", "text-anchor": "middle"}, `poses done (of ${total})`));
   for (const [key, cls] of [["mean", "mean"], ["max", "max"]]) {
     if (pts.length) nodes.push(s("polyline", {class: "line " + cls, points: pts.map((p) => `${x(p.done)},${y(p.live_error[key])}`).join(" ")}));
     for (const p of pts) nodes.push(s("circle", {class: "dot " + cls, cx: x(p.done), cy: y(p.live_error[key]), r: 2.5}));
   }
   if (after) {
-    for (const [set, st] of Object.entries(after)) {
-      nodes.push(s("line", {class: "after " + set, x1: L, x2: W - R, y1: y(st.mean), y2: y(st.mean)}),
-                 s("text", {class: "tick after-label", x: W - R - 4, y: y(st.mean) - 4, "text-anchor": "end"},
-                   `after, ${set}: mean ${mm(st.mean)} mm`));
-    }
+    Object.entries(after).forEach(([set, st], i) => {
+      nodes.push(s("line", {class: "after set-" + i, x1: L, x2: W - R, y1: y(st.mean), y2: y(st.mean)}),
+                 s("line", {class: "after set-" + i, x1: L + 240 + 240 * i, x2: L + 262 + 240 * i, y1: H - 12, y2: H - 12}),
+                 s("text", {class: "legend after-label set-" + i, x: L + 268 + 240 * i, y: H - 8},
+                   `after, ${set}: ${mm(st.mean)} mm mean`));
+    });
   }
-  nodes.push(s("text", {x: L + 8, y: T + 14, class: "legend mean"}, "● nominal mean"),
-             s("text", {x: L + 130, y: T + 14, class: "legend max"}, "● nominal max"));
+  nodes.push(s("text", {x: L, y: H - 8, class: "legend mean"}, "● nominal, mean"),
+             s("text", {x: L + 120, y: H - 8, class: "legend max"}, "● nominal, max"));
   svg.replaceChildren(...nodes);
   svg.dataset.points = String(pts.length);
 }
@@ -233,7 +236,7 @@ function campaignPage() {
   };
   const drawErrors = (stats, live) => {
     const rows = [];
-    if (live) rows.push(el("tr", {}, el("td", {}, "calibration so far"), el("td", {}, "nominal"),
+    if (live && !stats) rows.push(el("tr", {}, el("td", {}, "calibration so far"), el("td", {}, "nominal"),
       el("td", {class: "num"}, mm(live.mean)), el("td", {class: "num"}, mm(live.max)), el("td", {class: "num"}, live.count)));
     for (const [set, phases] of Object.entries(stats || {})) {
       for (const phase of ["before", "after"]) if (phases[phase]) rows.push(el("tr", {class: "final"}, el("td", {}, set),
@@ -249,7 +252,8 @@ function campaignPage() {
   };
   const drawFaults = (devices) => {
     const items = faults.map((f) => el("li", {class: "fault"}, f));
-    for (const d of devices || []) if (!["connected", "idle", "ok", "ready"].includes(d.state)) {
+    // Device states (calsvc.plugins): robots idle/moving/stopped/fault/disconnected, instruments ready/busy/fault/...
+    for (const d of devices || []) if (["fault", "disconnected", "error"].includes(d.state) || d.message) {
       items.push(el("li", {class: "fault"}, `${d.name} (${d.driver}): ${d.state}${d.message ? " — " + d.message : ""}`));
     }
     $("faults").replaceChildren(...(items.length ? items : [el("li", {class: "muted"}, "none")]));
