@@ -230,3 +230,18 @@ def test_an_early_stop_that_meets_the_tolerance_is_not_a_failure(data: tuple[Pat
     assert np.all(np.abs(short.x[kept] - full.x[kept]) < 0.05 * std)
     one = calibrate(truth.nominal, cal, marker0=marker, options=IdentifyOptions(max_iterations=1))
     assert any("stopped early: iteration limit reached" in w for w in one.warnings)
+
+
+def test_design_box_in_millimetres_is_refused_or_converted(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    base = ["design", "--robot", "irb120", "--poses", "12", "--candidates", "400", "--out", str(tmp_path / "p.csv")]
+    assert main([*base, "--box", "200,-300,200,600,300,700"]) == 2
+    err = capsys.readouterr().err
+    assert "--box: values up to 700 look like millimetres" in err and len(err.strip().splitlines()) == 1
+    assert main([*base, "--box", "200,-300,200,600,300,700", "--units", "mm", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["poses"] == 12
+    rows = list(csv.DictReader((tmp_path / "p.csv").read_text().splitlines()))
+    chain = robots.load("irb120")
+    q = np.array([[float(r[f"q{i + 1}"]) for i in range(6)] for r in rows])
+    tips = chain.fk(q)[:, :3, 3]
+    assert np.all(tips >= np.array([0.2, -0.3, 0.2]) - 1e-9) and np.all(tips <= np.array([0.6, 0.3, 0.7]) + 1e-9)
