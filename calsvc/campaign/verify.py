@@ -71,9 +71,11 @@ def _pose(d: dict[str, list[float]]) -> np.ndarray:
 
 
 class Calibrated:
-    """What a result directory says: calibrated chain (with the cell's limits), base, markers."""
+    """What a result directory says: calibrated chain (with the cell's limits), base, markers, and
+    the joint terms of DIR/model.json (compliance, cyclic errors) when the identified level has them."""
 
     def __init__(self, result_dir: Path, safety: Safety) -> None:
+        from calsvc.io.modelfile import FILENAME, read_model_file
         from calsvc.io.models import load_model
 
         report = json.loads((result_dir / "report.json").read_text())
@@ -83,13 +85,20 @@ class Calibrated:
         self.chain: SerialChain = replace(chain, joints=limited)
         self.base = _pose(report["base_in_measurement"])
         self.markers = {m: _pose(v) for m, v in report["markers"].items()}
+        self.model = read_model_file(result_dir) if (result_dir / FILENAME).exists() else None
+        self.deflection = self.model.deflection() if self.model is not None else None
 
     def marker_in_measurement(self, q: np.ndarray, marker: str) -> np.ndarray:
-        tips = self.chain.fk(np.atleast_2d(q))
+        """Where the identified model (every term) puts the marker for commanded joints q (P, N)."""
+        q = np.atleast_2d(q)
+        if self.model is not None:
+            out: np.ndarray = self.model.predict(q, [marker] * len(q))[:, :3, 3]
+            return out
+        tips = self.chain.fk(q)
         off = self.markers[marker][:3, 3]
         pts = np.einsum("pij,j->pi", tips[:, :3, :3], off) + tips[:, :3, 3]
-        out: np.ndarray = pts @ self.base[:3, :3].T + self.base[:3, 3]
-        return out
+        result: np.ndarray = pts @ self.base[:3, :3].T + self.base[:3, 3]
+        return result
 
 
 def targets_of(journal: Any, campaign: str) -> dict[int, tuple[float, ...]]:
@@ -117,7 +126,7 @@ def compensate(cal: Calibrated, safety: Safety, mode: str, marker: str, targets:
     nominal_off = safety.markers.get(marker, np.zeros(3))
     model = CompensationModel(calibrated=cal.chain, nominal=safety.chain,
                               tool=se3.transform(translation=cal.markers[marker][:3, 3]),
-                              nominal_tool=se3.transform(translation=nominal_off))
+                              nominal_tool=se3.transform(translation=nominal_off), deflection=cal.deflection)
     full = all(len(t) == 7 for t in targets)
     if full:
         arr = np.array([se3.transform(se3.quat_to_matrix(np.array(t[3:])), np.array(t[:3])) for t in targets])
