@@ -276,7 +276,10 @@ def test_identification_after_the_poses_writes_the_result_dir(tmp_path: Path) ->
     row = journal.campaign("c1")
     assert row is not None and row.status == "done", row.reason
     out = Path(str(row.result_dir))
-    assert {p.name for p in out.iterdir()} == {"cell.urdf", "robot.urdf", "report.json", "errors.csv", "model.json"}
+    files = {p.name for p in out.iterdir()}
+    # A compliant level (chosen by cross-validation on this realistic cell) adds its gravity URDF.
+    assert {"cell.urdf", "robot.urdf", "report.json", "errors.csv", "model.json"} <= files
+    assert files <= {"cell.urdf", "robot.urdf", "report.json", "errors.csv", "model.json", "nominal.urdf"}
     # The realistic Motta cell keeps what no geometric model holds (compliance, reducer errors, warm-up).
     stats = row.summary["statistics"]["validation"] if row.summary else None
     assert stats is not None and stats["after"]["mean"] < 0.25 * stats["before"]["mean"]

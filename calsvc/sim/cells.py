@@ -74,7 +74,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "ensta-ur10e": {
         "robot": "ur10e",
         "errors": {"translation": 18.0 * _MM, "rotation": 18.0 * _MRAD, "joint_offset": 36.0 * _MRAD,
-                   "compliance": 5e-6, "encoder_resolution": 2.4e-5, "repeatability": 1e-5,
+                   "compliance": 5e-6, "encoder_resolution": 0.0, "repeatability": 1e-5,
                    "cyclic_1x": 0.15 * _MRAD, "cyclic_2x": 0.1 * _MRAD, "backlash": 0.03 * _MRAD,
                    "thermal_expansion": 23e-6, "warmup_kelvin": 4.0, "warmup_time": 1800.0},
         "payload": 0.5,
@@ -86,7 +86,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "ensta-panda": {
         "robot": "panda",
         "errors": {"translation": 3.2 * _MM, "rotation": 6.5 * _MRAD, "joint_offset": 6.5 * _MRAD,
-                   "compliance": 1e-5, "encoder_resolution": 2e-5, "repeatability": 3.5e-5,
+                   "compliance": 1e-5, "encoder_resolution": 0.0, "repeatability": 3.5e-5,
                    "cyclic_1x": 0.15 * _MRAD, "cyclic_2x": 0.1 * _MRAD, "backlash": 0.03 * _MRAD,
                    "thermal_expansion": 23e-6, "warmup_kelvin": 3.0, "warmup_time": 1800.0},
         "payload": 0.5,
