@@ -29,7 +29,7 @@ from calsvc.sim.world import World
 INST = "optitrack"
 MARKERS = [f"m{i}" for i in range(1, 8)]
 # A UR10e configuration in which the robot's own links hide some of the tool's spheres.
-OCCLUDING_Q = np.array([-2.212, 2.008, 1.152, 1.804, -1.938, 1.9])
+OCCLUDING_Q = np.array([-2.561, 1.975, 0.965, 1.694, -2.02, 1.853])  # links hide m1..m5 on the ensta-ur10e truth
 
 
 # --- a scripted transport in pymeasure's expected_protocol shape ------------------------------
@@ -594,7 +594,10 @@ def test_natnetsdk_client_receives_rigid_body(world: World) -> None:
     truth = world.true_measurement(INST, "m1")
     positions = np.array([p for _, p, _ in bodies])
     assert {i for i, _, _ in bodies} == {1}
-    assert np.linalg.norm(positions.mean(axis=0) - truth[:3, 3]) < 0.2e-3
+    # The mean of the frames: the camera's random noise averages out, its fixed volume distortion
+    # (0.1 mm RMS per axis in the ensta presets) does not.
+    distortion = world.systematic_reading(INST, truth[:3, 3]) - truth[:3, 3]
+    assert np.linalg.norm(positions.mean(axis=0) - truth[:3, 3] - distortion) < 0.2e-3
     for _, _, q in bodies[:5]:
         assert np.linalg.norm(se3.log3(truth[:3, :3].T @ se3.quat_to_matrix(np.array(q)))) < 3e-3
     assert frames[0]["labeled_marker_count"] == 7 and frames[0]["rigid_body_count"] == 1
