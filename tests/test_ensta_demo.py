@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -42,10 +43,12 @@ def test_ur10e_cell_through_the_ur_and_natnet_protocols(tmp_path: Path) -> None:
     assert floor["floor_fit"]["mean"] > 2 * floor["expected_noise_mean"]
     assert floor["ours_vs_truth"]["mean"] < 2.0 * floor["floor_fit_vs_truth"]["mean"] + 5e-6
     # The slides' parameter count: 18 kinematic + 6 base + 7 x 3 sphere offsets less redundancies; on
-    # this realistic cell the level chosen by cross-validation may add joint compliances on top.
+    # this realistic cell the level chosen by cross-validation may add joint compliances (<joint>.c) and
+    # reducer cyclic terms (<joint>.a1c ... a2s) on top.
     report = json.loads((Path(out["results"]) / "report.json").read_text())
-    assert len([p for p in report["parameters"] if not p["name"].endswith(".c")]) == 45
-    assert 45 <= ours["parameters"] <= 45 + 6
+    geometric = [p["name"] for p in report["parameters"] if not re.search(r"\.(c|a[12][cs])$", p["name"])]
+    assert len(geometric) == 45, report.get("model_level")
+    assert 45 <= ours["parameters"] <= 45 + 6 * 5
     assert d["pose_selection"]["method"].startswith("D-optimal") and d["pose_selection"]["pool"] >= 30
     assert set(d["per_marker"]) == set(SPHERES)
     for m in SPHERES:
