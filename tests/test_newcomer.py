@@ -61,9 +61,10 @@ def test_the_quickstart_walk(tmp_path: Path) -> None:
     assert done.returncode == 0, f"stdout:\n{done.stdout[-3000:]}\nstderr:\n{done.stderr[-3000:]}"
     out = done.stdout
     # 1. the demo and its report
-    assert "held-out poses: mean error" in out
+    assert "motta: paper vs calsvc" in out and "after, measured (compensated moves" in out
     demo_result = next((tmp_path / "demo-state" / "results" / "motta").iterdir())
-    assert (demo_result / "report.html").is_file() and len(list(demo_result.glob("report-*.png"))) == 6
+    assert (demo_result / "report.html").is_file() and len(list(demo_result.glob("report-*.png"))) == 7
+    assert (demo_result / "report-verification.png").is_file()  # the measured "after" beside the prediction
     assert "per-pose errors: errors.csv in the result directory" in out
     html = (demo_result / "report.html").read_text()
     assert "central-1" not in html or "Error over the workspace" in html
