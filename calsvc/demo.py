@@ -61,6 +61,11 @@ def floor(cell: str) -> dict[str, float]:
             "value": float((sheet["repeatability"] ** 2 + sheet["instrument"] ** 2) ** 0.5)}
 
 
+JSON_KEYS = frozenset({"cell", "before", "after", "verified", "verification", "paper", "floor", "results", "campaign",
+                       "devices", "poses", "iso9283", "seconds", "details"})
+"""The top-level keys of every demo cell's ``--json``."""
+
+
 def uniform(cell: str, final: Any, devices: str, seconds: float, details: dict[str, Any] | None = None,
             iso9283: dict[str, Any] | None = None) -> dict[str, Any]:
     """The demo's JSON, the same keys for every cell."""

@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from calsvc.demo import JSON_KEYS
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -19,7 +21,7 @@ def test_demo_json_before_after_verified(tmp_path: Path) -> None:
     result = json.loads(out.stdout)
     assert time.monotonic() - t0 < 120
     assert result["devices"].startswith("abb-s3 + romer emulators")
-    assert {"before", "after", "verified", "paper", "results"} <= set(result)
+    assert set(result) == JSON_KEYS  # the same keys as the ENSTA cells (tests/test_ensta_demo.py)
     for key in ("before", "after", "verified"):
         assert set(result[key]) == {"mean", "rms", "max", "std", "n"}
     # Uncalibrated: the paper's 1.5 mm mean within +-30 %.

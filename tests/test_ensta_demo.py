@@ -11,14 +11,13 @@ from pathlib import Path
 import pytest
 
 from calsvc import demo_ensta
-from calsvc.demo import DemoError, comparison
+from calsvc.demo import JSON_KEYS, DemoError, comparison
 
 REPO = Path(__file__).resolve().parents[1]
 SPHERES = [f"m{i}" for i in range(1, 8)]
 
 
-KEYS = {"cell", "before", "after", "verified", "verification", "paper", "floor", "results", "campaign", "devices",
-        "poses", "iso9283", "seconds", "details"}
+KEYS = JSON_KEYS  # the same keys as the motta demo (tests/test_demo.py)
 STATS = {"mean", "rms", "max", "std", "n"}
 
 
