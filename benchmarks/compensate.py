@@ -1,6 +1,7 @@
 """Compensation benchmark: ``calsvc compensate`` as a whole process, 10 to 10,000 targets.
 
-A calibrated model is identified once on the simulated IRB120 cell (``calsvc identify``). Targets
+A calibrated model is identified once on the simulated IRB120 cell (``calsvc identify --model
+geometric``). Targets
 are tool points (or full tool poses) the calibrated robot reaches at random joint values inside
 its limits, written as a CSV with or without joint seed columns (the true joints + 0.05 rad).
 Each row runs ``calsvc compensate`` in a fresh process and reports:
@@ -52,8 +53,10 @@ def identify(d: Path) -> World:
         pos.append(world.measure(INSTRUMENT, MARKER)[0])
     write_csv(d / "cal.csv", Observations.from_arrays(np.array(enc), np.array(pos), [MARKER], sigma=10e-6))
     xyz = ",".join(str(v) for v in world.nominal_markers[MARKER][:3, 3])
-    code = main(["identify", "--robot", "irb120", "--observations", str(d / "cal.csv"), "--marker",
-                 f"{MARKER}={xyz}", "--out", str(d / "model"), "--json"])
+    # The geometric level: robot.urdf is then the whole model, so pinocchio on it is an independent
+    # check of the answers (a compliant level would add model.json's joint deflections).
+    code = main(["identify", "--robot", "irb120", "--model", "geometric", "--observations", str(d / "cal.csv"),
+                 "--marker", f"{MARKER}={xyz}", "--out", str(d / "model"), "--json"])
     assert code == 0
     return world
 
