@@ -89,6 +89,7 @@ class OptiTrackConfig(PluginConfig):
 @dataclass(frozen=True)
 class _Received:
     seq: int
+    epoch: int  # drains the reader had finished before the recv that returned this frame began
     frame: natnet.FrameOfData
     wall: float  # time.time() on arrival
     exposed: float | None  # camera mid-exposure in the server's clock, seconds
@@ -126,6 +127,10 @@ class OptiTrack:
         # Recent (arrival - exposure) clock differences; their minimum maps server stamps to our clock.
         self._offsets: deque[float] = deque(maxlen=256)
         self._seq = 0
+        # measure() asks the reader to drain the receive queue (fence wanted); the reader polls the
+        # socket until it is empty and then counts the drain done. Frames read by a recv that began
+        # before that were queued or in flight at the call: they may show the robot elsewhere.
+        self._fence_wanted = self._fence_done = 0
         self._last_number: int | None = None
         self._last_send = 0.0
         self._stats = {"frames": 0.0, "decode_errors": 0.0, "dropped": 0.0, "stale": 0.0,
@@ -252,13 +257,22 @@ class OptiTrack:
                     self._background_send(natnet.Connect(), transport)
                 elif now - self._last_send >= c.keepalive_interval:
                     self._background_send(natnet.KeepAlive(), transport)
+            with self._cond:
+                wanted, epoch = self._fence_wanted, self._fence_done
+            draining = wanted > epoch
             try:
-                data = transport.recv(min(0.1, self.config.keepalive_interval))
+                data = transport.recv(0.0 if draining else min(0.1, self.config.keepalive_interval))
             except OSError as exc:
                 if self._running:
                     self._fault = f"NatNet socket error: {exc}"
+                with self._cond:
+                    self._cond.notify_all()
                 return
             if data is None:
+                if draining:  # the queue is empty at a moment after every pending measure() call
+                    with self._cond:
+                        self._fence_done = wanted
+                        self._cond.notify_all()
                 continue
             try:
                 message = natnet.decode(data)
@@ -266,7 +280,7 @@ class OptiTrack:
                 self._stats["decode_errors"] += 1
                 continue
             if isinstance(message, natnet.FrameOfData):
-                self._take_frame(message)
+                self._take_frame(message, epoch)
                 changed = message.params & natnet.FRAME_MODELS_CHANGED
                 if changed and time.monotonic() - self._last_modeldef > c.timeout:
                     self._last_modeldef = time.monotonic()
@@ -295,7 +309,7 @@ class OptiTrack:
             self._stats["model_updates"] += 1
             self._fault = None
 
-    def _take_frame(self, frame: natnet.FrameOfData) -> None:
+    def _take_frame(self, frame: natnet.FrameOfData, epoch: int) -> None:
         with self._cond:
             last = self._last_number
             if last is not None and last - frame.frame_number > RESTART_WINDOW:
@@ -317,12 +331,11 @@ class OptiTrack:
             if freq > 0 and frame.stamp_camera_mid_exposure > 0:
                 exposed = frame.stamp_camera_mid_exposure / freq
                 self._offsets.append(now - exposed)
-            self._frames.append(_Received(self._seq, frame, time.time(), exposed))
+            self._frames.append(_Received(self._seq, epoch, frame, time.time(), exposed))
             self._cond.notify_all()
 
     # --- measuring --------------------------------------------------------------------------
     def measure(self, markers: Sequence[str] | None = None) -> list[Measurement]:
-        self._busy = True
         try:
             return self._measure(markers)
         finally:
@@ -339,14 +352,16 @@ class OptiTrack:
         if unknown:
             known = sorted(targets)
             raise Unreachable(f"OptiTrack knows no rigid body or marker {unknown}; known: {known}")
+        start = time.monotonic()
+        deadline = start + self.config.measure_timeout
+        fence = self._drain(deadline)
+        self._busy = True
         n_frames = self.config.frames
         samples: Samples = {n: [] for n in names}
         misses = dict.fromkeys(names, 0)
         wanted = set(names)
-        deadline = time.monotonic() + self.config.measure_timeout
         with self._cond:
             seen = self._seq
-        start = time.monotonic()
         unstamped = 0
         got_frame = False
         stamp = time.time()
@@ -357,6 +372,8 @@ class OptiTrack:
             frames, offset = batch
             for rec in frames:
                 seen, got_frame = rec.seq, True
+                if rec.epoch < fence:
+                    continue  # queued or in flight when measure() was called
                 # A frame exposed before the call (latency, socket backlog) may show the robot moving.
                 if rec.exposed is not None and offset is not None:
                     if rec.exposed + offset < start:
@@ -374,6 +391,21 @@ class OptiTrack:
                     if misses[name] >= self.config.max_invalid_frames:
                         self._missing(targets[name], misses[name], wanted)
         return self._results(targets, names, wanted, samples, stamp)
+
+    def _drain(self, deadline: float) -> int:
+        """Have the reader empty the receive queue; the fence a frame's epoch must reach to count."""
+        with self._cond:
+            self._fence_wanted += 1
+            fence = self._fence_wanted
+            while self._fence_done < fence:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._transport is None or self._thread is None or not self._thread.is_alive():
+                    if (fault := self._fault) is not None:
+                        raise DeviceFault(fault)
+                    t = self.config.measure_timeout
+                    raise DeviceTimeout(f"the NatNet receive queue did not drain in {t:.1f} s")
+                self._cond.wait(left)
+        return fence
 
     def _wait_frames(self, seen: int, deadline: float) -> tuple[list[_Received], float | None] | None:
         """Frames after ``seen`` and the current server-to-local clock offset; None on timeout."""

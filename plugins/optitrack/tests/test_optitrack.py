@@ -34,10 +34,12 @@ OCCLUDING_Q = np.array([-2.561, 1.975, 0.965, 1.694, -2.02, 1.853])  # links hid
 
 # --- a scripted transport in pymeasure's expected_protocol shape ------------------------------
 class ScriptedTransport:
-    """Replays ("send", bytes) / ("recv", bytes) / ("gate", predicate) steps in order.
+    """Replays ("send", bytes) / ("recv", bytes) / ("queued", bytes) / ("gate", predicate) steps in order.
 
     A send must match the next step exactly; recv returns the next step's bytes once every step
-    before it was consumed; a gate holds the script until its predicate is true.
+    before it was consumed; a gate holds the script until its predicate is true. A "recv" datagram
+    arrives while a recv waits for it (a poll, timeout 0, finds the socket empty); a "queued" one is
+    already in the socket, so a poll returns it too.
     """
 
     def __init__(self, script: list[tuple[str, Any]]) -> None:
@@ -66,7 +68,8 @@ class ScriptedTransport:
         with self.cond:
             while True:
                 self._advance_gates()
-                if self.pos < len(self.script) and self.script[self.pos][0] == "recv":
+                kinds = ("queued",) if timeout <= 0 else ("recv", "queued")
+                if self.pos < len(self.script) and self.script[self.pos][0] in kinds:
                     self.pos += 1
                     self.cond.notify_all()
                     return bytes(self.script[self.pos - 1][1])
@@ -237,6 +240,38 @@ def test_scripted_frames_exposed_before_the_call_are_not_used() -> None:
             time.sleep(0.005)
         out = drv.measure(["tool", "a"])
     # Stamped frames are judged by their stamps: skip_frames (for unstamped ones) is not applied.
+    assert [m.position for m in out] == [pytest.approx((1.0, 1.0, 1.0))] * 2
+
+
+def test_scripted_frames_queued_at_the_call_are_not_used() -> None:
+    """The stale-frame race, made deterministic: the reader is held while frames of the old pose
+    queue up, and their stamps map after the call (the latency seen so far was large, so the
+    clock offset is overestimated). measure() drains the queue first: only the new pose counts."""
+    hz = SERVER.clock_frequency
+    m0 = 1000 * hz
+    box: list[OptiTrack] = []
+
+    def fence_asked() -> bool:
+        return bool(box) and box[0]._fence_wanted > box[0]._fence_done
+
+    script = handshake() + [
+        ("recv", frame(1, (5.0, 5.0, 5.0), (5.0, 5.0, 5.0), mid=m0)),
+        ("gate", lambda: bool(box) and box[0].status().extra["frames"] == 1),
+        ("gate", fence_asked),                                                   # measure() was called
+        ("queued", frame(2, (5.0, 5.0, 5.0), (5.0, 5.0, 5.0), mid=m0 + 10 * hz)),  # old pose, in the queue
+        ("queued", frame(3, (5.0, 5.0, 5.0), (5.0, 5.0, 5.0), mid=m0 + 10 * hz + 1)),
+        ("gate", busy(box)),
+        ("recv", frame(4, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0), mid=m0 + 20 * hz)),
+        ("recv", frame(5, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0), mid=m0 + 20 * hz + 1)),
+        ("send", natnet.encode(natnet.Disconnect())),
+    ]
+    with expected_protocol(script, frames=2) as drv:
+        box.append(drv)
+        deadline = time.monotonic() + 2.0
+        while drv.status().extra["frames"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        out = drv.measure(["tool", "a"])
+        assert drv.status().extra["frames"] == 5  # the queued frames were read, and not averaged
     assert [m.position for m in out] == [pytest.approx((1.0, 1.0, 1.0))] * 2
 
 
