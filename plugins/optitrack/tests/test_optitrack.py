@@ -251,18 +251,18 @@ def test_scripted_frames_queued_at_the_call_are_not_used() -> None:
     m0 = 1000 * hz
     box: list[OptiTrack] = []
 
-    def fence_asked() -> bool:
+    def called() -> bool:  # measure() has asked the reader to drain (white box: the call's fence)
         return bool(box) and box[0]._fence_wanted > box[0]._fence_done
 
     script = handshake() + [
         ("recv", frame(1, (5.0, 5.0, 5.0), (5.0, 5.0, 5.0), mid=m0)),
         ("gate", lambda: bool(box) and box[0].status().extra["frames"] == 1),
-        ("gate", fence_asked),                                                   # measure() was called
+        ("gate", called),                                                        # measure() is called
         ("queued", frame(2, (5.0, 5.0, 5.0), (5.0, 5.0, 5.0), mid=m0 + 10 * hz)),  # old pose, in the queue
         ("queued", frame(3, (5.0, 5.0, 5.0), (5.0, 5.0, 5.0), mid=m0 + 10 * hz + 1)),
         ("gate", busy(box)),
-        ("recv", frame(4, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0), mid=m0 + 20 * hz)),
-        ("recv", frame(5, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0), mid=m0 + 20 * hz + 1)),
+        ("recv", frame(4, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0), mid=m0 + 10 * hz + 2)),  # the new pose
+        ("recv", frame(5, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0), mid=m0 + 10 * hz + 3)),
         ("send", natnet.encode(natnet.Disconnect())),
     ]
     with expected_protocol(script, frames=2) as drv:
