@@ -5,8 +5,10 @@ thread takes frames of data (on the command socket in unicast, on the multicast 
 otherwise) and, in unicast, sends NAT_KEEPALIVE so the server keeps streaming to us.
 
 measure(names): a name is a rigid body (full pose) or one of its markers (labeled marker
-position). Only frames exposed after the call count (camera mid-exposure stamps mapped onto the
-local clock); a frame contributes to a name only when the rigid body's tracking-valid bit is
+position). It first has the reader drain the receive queue: frames queued in the socket or read
+by a recv begun before the call may show the robot where it was, and are never used. Of the
+frames read after that, only those exposed after the call count (camera mid-exposure stamps
+mapped onto the local clock); a frame contributes to a name only when the rigid body's tracking-valid bit is
 set / the labeled marker is present and not occluded. A name missing from ``max_invalid_frames``
 frames is a DeviceFault (``on_missing="fault"``) or is left out of the result
 (``on_missing="skip"``); a name whose frames spread as if it moved is a DeviceFault. Nothing is
@@ -262,6 +264,7 @@ class OptiTrack:
             draining = wanted > epoch
             try:
                 data = transport.recv(0.0 if draining else min(0.1, self.config.keepalive_interval))
+                arrived = time.monotonic()  # before decoding: the clock offset is judged on arrival
             except OSError as exc:
                 if self._running:
                     self._fault = f"NatNet socket error: {exc}"
@@ -280,7 +283,7 @@ class OptiTrack:
                 self._stats["decode_errors"] += 1
                 continue
             if isinstance(message, natnet.FrameOfData):
-                self._take_frame(message, epoch)
+                self._take_frame(message, epoch, arrived)
                 changed = message.params & natnet.FRAME_MODELS_CHANGED
                 if changed and time.monotonic() - self._last_modeldef > c.timeout:
                     self._last_modeldef = time.monotonic()
@@ -309,7 +312,7 @@ class OptiTrack:
             self._stats["model_updates"] += 1
             self._fault = None
 
-    def _take_frame(self, frame: natnet.FrameOfData, epoch: int) -> None:
+    def _take_frame(self, frame: natnet.FrameOfData, epoch: int, arrived: float) -> None:
         with self._cond:
             last = self._last_number
             if last is not None and last - frame.frame_number > RESTART_WINDOW:
@@ -325,12 +328,11 @@ class OptiTrack:
             self._last_frame = time.monotonic()
             self._seq += 1
             self._stats["frames"] += 1
-            now = time.monotonic()
             exposed = None
             freq = self.server_info.clock_frequency if self.server_info is not None else 0
             if freq > 0 and frame.stamp_camera_mid_exposure > 0:
                 exposed = frame.stamp_camera_mid_exposure / freq
-                self._offsets.append(now - exposed)
+                self._offsets.append(arrived - exposed)
             self._frames.append(_Received(self._seq, epoch, frame, time.time(), exposed))
             self._cond.notify_all()
 
