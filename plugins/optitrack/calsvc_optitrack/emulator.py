@@ -189,11 +189,12 @@ class NatNetEmulator:
 
     # --- data stream ------------------------------------------------------------------------
     def _next_frame(self) -> natnet.FrameOfData:
-        with self._lock:
-            self.frame_number += 1
-            number = self.frame_number
         # Cameras expose all markers at one instant: no move may start while the frame is built.
+        # The number is taken with the exposure, so numbers and stamps rise together (as Motive's).
         with self.world.lock:
+            with self._lock:
+                self.frame_number += 1
+                number = self.frame_number
             exposed = time.monotonic() - self._t0
             frame = self.scene.frame(number, exposed, int(exposed * CLOCK_HZ))
         transmit = int((time.monotonic() - self._t0) * CLOCK_HZ)
