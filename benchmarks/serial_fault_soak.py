@@ -36,6 +36,8 @@ def main() -> int:
                                   cwd=REPO, capture_output=True, text=True)
             seconds = time.perf_counter() - t0
             last = next((ln for ln in reversed(proc.stdout.splitlines()) if " passed" in ln or " failed" in ln), "")
+            if proc.returncode != 0:  # what failed: the assertion lines
+                last += " | " + " ".join(ln.strip() for ln in proc.stdout.splitlines() if ln.startswith("E  "))[:600]
             results.append({"run": i + 1, "passed": proc.returncode == 0, "seconds": seconds, "summary": last})
             if not args.json:
                 print(f"run {i + 1:3d}: {'pass' if proc.returncode == 0 else 'FAIL'}  {seconds:6.1f} s  {last}",

@@ -436,7 +436,9 @@ def test_serial_device_fault_pauses_with_the_reason_then_resume_completes(tmp_pa
             assert time.monotonic() < deadline, reasons[-5:]
             time.sleep(0.01)
         abb.silent = False
-        call(session, keys.key("motta", keys.CAMPAIGN_RESUME), CampaignRef(campaign=info.id), CampaignInfo)
+        # resume reopens the links (retried like a device verb): bounded like the pause above
+        call(session, keys.key("motta", keys.CAMPAIGN_RESUME), CampaignRef(campaign=info.id), CampaignInfo,
+             timeout=pause_within)
         final = wait_status(session, "motta", info.id, ("done",), timeout=30)
         assert final.measured + final.skipped == 20 and final.pending == 0
         poses = d.journal.poses(info.id)

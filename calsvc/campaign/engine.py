@@ -215,11 +215,17 @@ class Runner:
             reopen = self._link_fault and self.reconnect is not None
         if reopen:
             assert self.reconnect is not None
-            try:
-                self.reconnect()  # outside the lock: it takes the device lock
-            except Exception as exc:  # the link is still down: stay paused, say why
-                raise CampaignError(f"cannot resume: reopening the devices failed: "
-                                    f"{type(exc).__name__}: {exc}") from None
+            attempts = self.config.retries.device + 1  # as a device verb: a slow link may need a second go
+            for attempt in range(1, attempts + 1):
+                try:
+                    self.reconnect()  # outside the lock: it takes the device lock
+                    break
+                except Exception as exc:  # the link is still down: stay paused, say why
+                    if attempt == attempts:
+                        raise CampaignError(f"cannot resume: reopening the devices failed ({attempts} attempts): "
+                                            f"{type(exc).__name__}: {exc}") from None
+                    log.warning("campaign %s: reopening the devices, attempt %d: %s", self.campaign, attempt, exc)
+                    time.sleep(self.config.retries.delay)
         with self._cond:
             if not self._paused:
                 return  # another client resumed meanwhile
