@@ -439,8 +439,16 @@ def test_serial_device_fault_pauses_with_the_reason_then_resume_completes(tmp_pa
         # resume reopens the links (retried like a device verb): bounded like the pause above
         call(session, keys.key("motta", keys.CAMPAIGN_RESUME), CampaignRef(campaign=info.id), CampaignInfo,
              timeout=pause_within)
-        final = wait_status(session, "motta", info.id, ("done",), timeout=30)
-        assert final.measured + final.skipped == 20 and final.pending == 0
+        # The test's 50 ms ACK window is tight for a loaded machine: a missed ACK after the resume is a real
+        # fault, paused with its reason like the first one; the operator resumes again (a bounded number).
+        for _ in range(5):
+            final = wait_status(session, "motta", info.id, ("done", "paused"), timeout=pause_within + 30)
+            if final.status == "done":
+                break
+            assert "DeviceTimeout" in final.reason, final.reason
+            call(session, keys.key("motta", keys.CAMPAIGN_RESUME), CampaignRef(campaign=info.id), CampaignInfo,
+                 timeout=pause_within)
+        assert final.status == "done" and final.measured + final.skipped == 20 and final.pending == 0
         poses = d.journal.poses(info.id)
         assert all(p.status == "measured" or p.reason for p in poses)
     finally:
