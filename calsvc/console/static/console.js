@@ -180,7 +180,8 @@ function chart(svg, points, after) {
   const pts = points.filter((p) => p.live_error);
   const total = Math.max(1, ...points.map((p) => p.total || 0));
   const afterVals = after ? Object.values(after).flatMap((s) => [s.mean, s.max]) : [];
-  const ymax = Math.max(1e-6, ...pts.map((p) => p.live_error.max), ...afterVals) * 1.1;
+  const values = [...pts.map((p) => p.live_error.max), ...afterVals];
+  const ymax = values.length ? Math.max(1e-6, ...values) * 1.1 : 1e-3;
   const x = (d) => L + (W - L - R) * d / total, y = (v) => T + (H - T - B) * (1 - v / ymax);
   const ns = "http://www.w3.org/2000/svg";
   const s = (tag, attrs, text) => { const n = document.createElementNS(ns, tag);
@@ -196,7 +197,7 @@ function chart(svg, points, after) {
              s("text", {x: L + (W - L - R) / 2, y: H - B + 30, class: "axis", "text-anchor": "middle"}, `poses done (of ${total})`));
   for (const [key, cls] of [["mean", "mean"], ["max", "max"]]) {
     if (pts.length) nodes.push(s("polyline", {class: "line " + cls, points: pts.map((p) => `${x(p.done)},${y(p.live_error[key])}`).join(" ")}));
-    for (const p of pts) nodes.push(s("circle", {class: "dot " + cls, cx: x(p.done), cy: y(p.live_error[key]), r: 2.5}));
+    if (pts.length <= 300) for (const p of pts) nodes.push(s("circle", {class: "dot " + cls, cx: x(p.done), cy: y(p.live_error[key]), r: 2.5}));
   }
   if (after) {
     Object.entries(after).forEach(([set, st], i) => {
@@ -206,6 +207,8 @@ function chart(svg, points, after) {
                    `after, ${set}: ${mm(st.mean)} mm mean`));
     });
   }
+  if (!values.length) nodes.push(s("text", {x: L + (W - L - R) / 2, y: T + (H - T - B) / 2, class: "axis",
+    "text-anchor": "middle"}, "the first figure comes with the 4th measured calibration pose"));
   nodes.push(s("text", {x: L, y: H - 8, class: "legend mean"}, "● nominal, mean"),
              s("text", {x: L + 120, y: H - 8, class: "legend max"}, "● nominal, max"));
   svg.replaceChildren(...nodes);
@@ -276,6 +279,7 @@ function campaignPage() {
   };
   handlers.progress = (p) => {
     if (p.campaign !== CAMPAIGN) return;
+    if (points.length >= 4000) points = points.filter((_, i) => i % 2 === 0);  // a long campaign: the whole curve, thinner
     points.push({done: p.done, total: p.total, pose: p.pose, status: p.status, live_error: p.live_error, after: p.after});
     if (p.after) after = p.after;
     show(p);
