@@ -8,7 +8,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -103,10 +102,12 @@ def test_demo_removes_its_temporary_state_dir_unless_keep(capsys: pytest.Capture
 
 
 def test_ctrl_c_early_in_the_demo_is_one_line_and_no_traceback() -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "calsvc", "demo", "--sim"], cwd=REPO, stdout=subprocess.PIPE,
+    entry = ("import sys; import calsvc.cli.main as m; print('in main', flush=True); "
+             "sys.exit(m.main(['demo', '--sim']))")
+    proc = subprocess.Popen([sys.executable, "-c", entry], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    time.sleep(0.5)  # "in the first second": while the commands are still being imported
-    proc.send_signal(signal.SIGINT)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "in main"
+    proc.send_signal(signal.SIGINT)  # the demo's first moments: its commands and daemon still loading
     _out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "Traceback" not in err, err
     assert err.strip().splitlines()[-1] == "calsvc: interrupted"
