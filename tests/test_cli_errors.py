@@ -4,7 +4,6 @@ never a traceback, for every case the issue reproduced."""
 from __future__ import annotations
 
 import json
-import signal
 import socket
 import subprocess
 import sys
@@ -102,12 +101,11 @@ def test_demo_removes_its_temporary_state_dir_unless_keep(capsys: pytest.Capture
 
 
 def test_ctrl_c_early_in_the_demo_is_one_line_and_no_traceback() -> None:
-    entry = ("import sys; import calsvc.cli.main as m; print('in main', flush=True); "
+    # Ctrl-C 0.3 s into the demo (its commands and daemon still loading), sent by the process itself so
+    # that it always lands inside main() whatever the machine's load.
+    entry = ("import os, signal, sys, threading; import calsvc.cli.main as m; "
+             "threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start(); "
              "sys.exit(m.main(['demo', '--sim']))")
-    proc = subprocess.Popen([sys.executable, "-c", entry], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    assert proc.stdout is not None and proc.stdout.readline().strip() == "in main"
-    proc.send_signal(signal.SIGINT)  # the demo's first moments: its commands and daemon still loading
-    _out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "Traceback" not in err, err
-    assert err.strip().splitlines()[-1] == "calsvc: interrupted"
+    proc = subprocess.run([sys.executable, "-c", entry], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == "calsvc: interrupted"
