@@ -4,11 +4,9 @@ never a traceback, for every case the issue reproduced."""
 from __future__ import annotations
 
 import json
-import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -103,10 +101,11 @@ def test_demo_removes_its_temporary_state_dir_unless_keep(capsys: pytest.Capture
 
 
 def test_ctrl_c_early_in_the_demo_is_one_line_and_no_traceback() -> None:
-    proc = subprocess.Popen([sys.executable, "-m", "calsvc", "demo", "--sim"], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    time.sleep(0.5)  # "in the first second": while the commands are still being imported
-    proc.send_signal(signal.SIGINT)
-    _out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "Traceback" not in err, err
-    assert err.strip().splitlines()[-1] == "calsvc: interrupted"
+    # Ctrl-C 0.3 s into the demo (its commands and daemon still loading), sent by the process itself so
+    # that it always lands inside main() whatever the machine's load.
+    entry = ("import os, signal, sys, threading; import calsvc.cli.main as m; "
+             "threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start(); "
+             "sys.exit(m.main(['demo', '--sim']))")
+    proc = subprocess.run([sys.executable, "-c", entry], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == "calsvc: interrupted"
