@@ -202,8 +202,9 @@ def test_device_fault_is_retried_then_pauses_then_resumes_at_that_pose(tmp_path:
     assert "DeviceTimeout" in runner.reason and "after 3 attempts" in runner.reason
     assert journal.campaign("c1").status == "paused"  # type: ignore[union-attr]
     assert journal.counts("c1") == {"pending": 6}
-    assert any(topic == "progress" and msg.status == "paused" and "DeviceTimeout" in msg.reason
-               for topic, msg in emitted)
+    # The status changes first, then the progress message goes out (under the same lock): wait for it.
+    wait_for(lambda: any(topic == "progress" and msg.status == "paused" and "DeviceTimeout" in msg.reason
+                         for topic, msg in list(emitted)))
     flaky.failing = False
     runner.resume()
     runner.join(10)
