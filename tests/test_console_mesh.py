@@ -5,6 +5,8 @@ live updates on the viewer's, controls on the operator's, and the router's ACL s
 from __future__ import annotations
 
 import re
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -75,5 +77,26 @@ def test_the_routers_acl_applies_to_the_console(mesh: Mesh, tmp_path: Path) -> N
             r = client.post("/api/cells/cell-b/campaigns", json=start, headers={"x-csrf-token": csrf})
             assert r.status_code == 504 and "access control" in r.json()["error"], r.text
             assert all(c["status"] != "running" for c in client.get("/api/cells/cell-b/campaigns").json()["campaigns"])
+    finally:
+        link.close()
+
+
+def test_a_slow_router_still_lists_every_cell(mesh: Mesh, tmp_path: Path) -> None:  # noqa: F811
+    """The cells list (and the e-stop's "every cell alive") comes from a liveliness query that the
+    router ends with its final reply; a router that answers late (a loaded machine: here it is stopped
+    for 1.5 s) delays the list, it never empties it. A one-second limit on that query lost both cells."""
+    _console, link = console_on(mesh, {"viewer": "viewer"}, tmp_path)
+    router = mesh.procs["router"]
+    try:
+        assert set(link.cells_alive()) == set(CELLS)
+        router.send_signal(signal.SIGSTOP)
+        resume = threading.Timer(1.5, router.send_signal, (signal.SIGCONT,))
+        resume.start()
+        try:
+            found = link.cells_alive()
+        finally:
+            resume.join()
+            router.send_signal(signal.SIGCONT)
+        assert set(found) == set(CELLS), f"cells alive after a late answer: {sorted(found)}"
     finally:
         link.close()

@@ -85,9 +85,15 @@ class Mesh:
         self._declared.append(session.liveliness().declare_subscriber(f"@{keys.ROOT}/**", on_token, history=True))
 
     def cells_alive(self) -> dict[str, set[str]]:
-        """Cells (and device tokens) alive now, asked from the mesh (blocking)."""
+        """Cells (and device tokens) alive now, asked from the mesh (blocking).
+
+        The router answers from its token table and ends the query with its final reply (about a
+        millisecond on loopback), so the timeout only bounds a slow mesh; it is the console's request
+        timeout, not a short fixed one: on a loaded router a one-second limit cut the answer off and
+        the console listed no cells at all (and an e-stop of "every cell alive" reached none).
+        """
         found: dict[str, set[str]] = {}
-        for reply in self.session("read").liveliness().get(f"@{keys.ROOT}/**", timeout=1.0):
+        for reply in self.session("read").liveliness().get(f"@{keys.ROOT}/**", timeout=self.timeout):
             if reply.ok is not None:
                 cell, device = keys.cell_of_token(str(reply.ok.key_expr))
                 found.setdefault(cell, set()).update([device] if device else [])
