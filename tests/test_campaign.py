@@ -378,3 +378,54 @@ def test_cell_priors_reach_the_identification(tmp_path: Path) -> None:
     assert report["priors"]["groups"]["joint-offsets"] == pytest.approx(1e-3)
     q0 = [p for p in report["parameters"] if p["name"].endswith(".q0")]
     assert q0 and all(p["prior_std"] == pytest.approx(1e-3) and p["std"] <= 1e-3 for p in q0)
+
+
+def test_status_read_while_identifying_never_pairs_the_runner_done_with_a_row_without_its_result(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The status RPC reads the journal row, then asks the live runner. A row read while the campaign was
+    identifying, answered after the runner wrote ``done`` (it is still alive, loading the calibration),
+    must not come out as ``done`` without the result dir and statistics (`calsvc demo --faults` saw that)."""
+    import dataclasses
+    import socket
+    import threading
+
+    from calsvc.bus.messages import CampaignStart
+    from calsvc.campaign.cell import CellRuntime
+    from calsvc.config import parse_config
+    from calsvc.daemon import Daemon
+
+    finishing, release = threading.Event(), threading.Event()
+    original = CellRuntime._finished
+
+    def held(self: CellRuntime, runner: Runner) -> None:  # the runner stays alive, its status done
+        finishing.set()
+        release.wait(60)
+        original(self, runner)
+
+    monkeypatch.setattr(CellRuntime, "_finished", held)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    cell = {"robot": {"driver": "sim", "world": "t-race"},
+            "instruments": [{"driver": "sim", "world": "t-race", "instrument": "romer"}],
+            "model": {"robot": "irb2000", "level": "geometric"}, "markers": {"tcp": MARKER},
+            "measure": {"repeats": 1}, "sim": {"preset": "motta", "seed": 1, "world": "t-race"}}
+    d = Daemon(parse_config({"service": {"state_dir": str(tmp_path), "zenoh": {"listen": [endpoint]}},
+                             "cells": {"motta": cell}})).start()
+    try:
+        runtime = d.cells["motta"]
+        cid = runtime.start_campaign(CampaignStart(calibration=[MottaPlan()],
+                                                   validation=[RandomPlan(count=10, seed=3)]))
+        assert finishing.wait(120), "the campaign did not finish"
+        runner = runtime.runner
+        assert runner is not None and runner.alive and runner.status == "done", runner and runner.reason
+        row = runtime.campaign_row(cid)
+        assert row.result_dir is not None
+        # What a status request read from the journal while identification was under way.
+        stale = dataclasses.replace(row, status="identifying", reason="", result_dir=None, summary=None)
+        info = runtime.info(stale)
+        assert info.status == "done"
+        assert info.result_dir == row.result_dir and info.statistics and "validation" in info.statistics
+    finally:
+        release.set()
+        d.stop()

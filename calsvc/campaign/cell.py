@@ -364,11 +364,16 @@ class CellRuntime:
         return row
 
     def info(self, row: CampaignRow) -> CampaignInfo:
-        counts = self.journal.counts(row.id)
         status, reason = row.status, row.reason
         runner = self.runner
         if runner is not None and runner.campaign == row.id and runner.alive:
-            status, reason = runner.status, runner.reason  # what the runner holds (a journal it cannot write)
+            # What the runner holds (a journal it cannot write), with the row read again under its state
+            # lock: ``row`` may be older than the status (read while identifying, before the runner wrote
+            # ``done`` with its result dir and statistics), and the two must describe the same moment.
+            with runner.state_lock:
+                status, reason = runner.status, runner.reason
+                row = self.journal.campaign(row.id) or row
+        counts = self.journal.counts(row.id)
         stats = None
         if row.summary and "statistics" in row.summary:
             stats = {s: {ph: Stats(**v) for ph, v in phases.items()} for s, phases in row.summary["statistics"].items()}

@@ -188,6 +188,11 @@ class Runner:
         return self._thread.is_alive()
 
     @property
+    def state_lock(self) -> threading.Condition:
+        """The lock every status change (memory, journal, bus) is made under: hold it to read both as one."""
+        return self._cond
+
+    @property
     def paused(self) -> bool:
         with self._cond:
             return self._paused
