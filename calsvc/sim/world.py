@@ -15,7 +15,7 @@ driven by the time the robot has spent moving). An instrument reports the marker
 scaled by its scale error, displaced by a smooth distortion of its measurement volume (both
 fixed: they do not average away) and its random noise.
 
-None of this is built from the identification's error model (``calsvc.core.errormodel``): the
+None of this is built from the error model that the identification fits: the
 truth is generated independently of what the calibration fits.
 """
 
