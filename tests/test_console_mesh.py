@@ -100,3 +100,56 @@ def test_a_slow_router_still_lists_every_cell(mesh: Mesh, tmp_path: Path) -> Non
         assert set(found) == set(CELLS), f"cells alive after a late answer: {sorted(found)}"
     finally:
         link.close()
+
+
+class _LostAnswers:
+    """A read session whose liveliness queries the router ends at once with no token (seen on a loaded
+    machine while every cell's token stood); it records the live subscriptions' callbacks."""
+
+    def __init__(self) -> None:
+        self.on_token: Any = None
+
+    def declare_subscriber(self, key: str, handler: Any) -> Any:
+        return _Declared()
+
+    def liveliness(self) -> Any:
+        session = self
+
+        class Liveliness:
+            def get(self, key: str, timeout: float) -> list[Any]:
+                return []
+
+            def declare_subscriber(self, key: str, handler: Any, history: bool) -> Any:
+                assert history, "the subscriber must also get the tokens declared before it"
+                session.on_token = handler
+                return _Declared()
+
+        return Liveliness()
+
+    def close(self) -> None:
+        pass
+
+
+class _Declared:
+    def undeclare(self) -> None:
+        pass
+
+
+class _Token:
+    def __init__(self, key: str, kind: str) -> None:
+        self.key_expr, self.kind = key, f"SampleKind.{kind}"
+
+
+def test_an_empty_liveliness_answer_hides_no_cell_the_live_subscriber_knows() -> None:
+    link = ConsoleMesh({}, Hub())
+    lost = _LostAnswers()
+    link.sessions["viewer"] = lost
+    assert link.cells_alive() == {}  # not live yet: the query's answer is all there is
+    link.start_live()
+    for key in ("@calsvc/cell-a", "@calsvc/cell-a/robot", "@calsvc/cell-b", "@calsvc/cell-b/sim"):
+        lost.on_token(_Token(key, "PUT"))
+    assert link.cells_alive() == {"cell-a": {"robot"}, "cell-b": {"sim"}}
+    lost.on_token(_Token("@calsvc/cell-a/robot", "DELETE"))  # a device link lost
+    lost.on_token(_Token("@calsvc/cell-b", "DELETE"))  # a cell gone
+    assert link.cells_alive() == {"cell-a": set()}
+    link.close()

@@ -46,6 +46,7 @@ class Mesh:
         self._declared: list[Any] = []
         self._lock = threading.Lock()
         self.alive: dict[str, set[str]] = {}  # cell -> device tokens seen
+        self._live = False  # the liveliness subscriber of start_live() keeps `alive` current
 
     def session(self, purpose: str) -> Any:
         """The session for ``purpose``: read, control or estop."""
@@ -83,6 +84,7 @@ class Mesh:
                 {"cell": cell, "device": device, "alive": alive})))
 
         self._declared.append(session.liveliness().declare_subscriber(f"@{keys.ROOT}/**", on_token, history=True))
+        self._live = True
 
     def cells_alive(self) -> dict[str, set[str]]:
         """Cells (and device tokens) alive now, asked from the mesh (blocking).
@@ -91,6 +93,12 @@ class Mesh:
         millisecond on loopback), so the timeout only bounds a slow mesh; it is the console's request
         timeout, not a short fixed one: on a loaded router a one-second limit cut the answer off and
         the console listed no cells at all (and an e-stop of "every cell alive" reached none).
+
+        The router can also end the query at once with no token at all while the cells' tokens stand
+        (seen on a loaded machine, about one query in ten with two busy loops beside the mesh; the
+        next query lists them again). Once :meth:`start_live` runs, its liveliness subscriber keeps
+        ``alive`` current from the tokens' own puts and deletes, so the answer is the query's tokens
+        together with those: a lost answer no longer hides a live cell from the list or the e-stop.
         """
         found: dict[str, set[str]] = {}
         for reply in self.session("read").liveliness().get(f"@{keys.ROOT}/**", timeout=self.timeout):
@@ -98,7 +106,11 @@ class Mesh:
                 cell, device = keys.cell_of_token(str(reply.ok.key_expr))
                 found.setdefault(cell, set()).update([device] if device else [])
         with self._lock:
-            self.alive = {c: set(d) for c, d in found.items()}
+            if self._live:  # the subscriber alone owns `alive` then: a query never brings back a deleted token
+                for cell, devices in self.alive.items():
+                    found.setdefault(cell, set()).update(devices)
+            else:
+                self.alive = {c: set(d) for c, d in found.items()}
         return found
 
     # --- requests -------------------------------------------------------------------------------
