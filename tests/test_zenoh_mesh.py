@@ -193,9 +193,17 @@ def status(session: Any, cell: str) -> CellState:
     return call(session, keys.key(cell, keys.STATUS), None, CellState, timeout=5)
 
 
-def alive_cells(session: Any) -> set[str]:
-    return {keys.cell_of_token(str(r.ok.key_expr))[0]
-            for r in session.liveliness().get("@calsvc/*", timeout=1.0) if r.ok is not None}
+def alive_cells(session: Any, tries: int = 10) -> set[str]:
+    """Cells whose tokens the router lists. On a loaded machine the router now and then ends a liveliness
+    query at once with no token while every token stands, so an empty answer is asked again, as
+    ``calsvc status`` does (up to ``tries`` queries)."""
+    found: set[str] = set()
+    for _ in range(tries):
+        found = {keys.cell_of_token(str(r.ok.key_expr))[0]
+                 for r in session.liveliness().get("@calsvc/*", timeout=1.0) if r.ok is not None}
+        if found:
+            break
+    return found
 
 
 def test_viewer_sees_both_cells(mesh: Mesh) -> None:
@@ -274,7 +282,7 @@ def test_unauthenticated_clients_get_nothing(mesh: Mesh, who: str) -> None:
     except zenoh.ZError:
         return  # refused at session open: the strongest "nothing"
     try:
-        assert alive_cells(session) == set()
+        assert alive_cells(session, tries=1) == set()
         assert no_reply(session, keys.key("cell-a", keys.STATUS), timeout=1.0)
         assert no_reply(session, keys.key("cell-a", keys.CAMPAIGN_START), CampaignStart(), timeout=1.0)
     finally:
