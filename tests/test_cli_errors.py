@@ -102,8 +102,13 @@ def test_demo_removes_its_temporary_state_dir_unless_keep(capsys: pytest.Capture
 
 def test_ctrl_c_early_in_the_demo_is_one_line_and_no_traceback() -> None:
     # Ctrl-C 0.3 s into the demo (its commands and daemon still loading), sent by the process itself so
-    # that it always lands inside main() whatever the machine's load.
-    entry = ("import os, signal, sys, threading; import calsvc.cli.main as m; "
+    # that it always lands inside main() whatever the machine's load. The child first takes Python's own
+    # SIGINT handler, as a command typed at a shell has: a process started with SIGINT ignored keeps it
+    # ignored (POSIX; Python then installs no handler), and in a pytest-xdist worker that had run other
+    # test files this child started with SIGINT ignored (seen: `signal.getsignal` 1 at its start), so
+    # the Ctrl-C was a no-op and the demo ran to its end.
+    entry = ("import os, signal, sys, threading; signal.signal(signal.SIGINT, signal.default_int_handler); "
+             "import calsvc.cli.main as m; "
              "threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start(); "
              "sys.exit(m.main(['demo', '--sim']))")
     proc = subprocess.run([sys.executable, "-c", entry], cwd=REPO, capture_output=True, text=True, timeout=120)
