@@ -3,6 +3,8 @@ PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 PLUGINS := $(wildcard plugins/*/pyproject.toml)
+# pytest-xdist workers for `make test` (each test file runs whole in one worker); 0 runs the suite serially.
+TEST_WORKERS ?= 2
 
 # Debian packages some tests drive: headless Chromium (the HTML report; with chromedriver, the
 # console) and systemd-analyze (the unit file). Installed when missing and we are root with apt;
@@ -40,7 +42,7 @@ system-deps:
 test: setup system-deps
 	$(BIN)/ruff check .
 	$(BIN)/mypy calsvc/core
-	$(BIN)/pytest
+	$(BIN)/pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: setup
 	$(BIN)/pip install -q -e ".[bench]"
