@@ -81,12 +81,14 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
     ``numeric``, every column it rejects) as lists of stripped strings. Blank lines are skipped;
     every problem names the file, line and column."""
     try:
-        lines = path.read_text().splitlines()
+        text = path.read_text()
     except OSError as exc:
         raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from exc
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a CSV text file (not UTF-8)") from None
-    rows = list(csv.reader(lines))
+    lines = text.splitlines()
+    # Without quotes a CSV line is its comma-separated fields: str.split is ~4x csv.reader.
+    rows = [line.split(",") for line in lines] if '"' not in text else list(csv.reader(lines))
     if not rows:
         raise InputError(f"{path}:1: empty file; expected a header with {','.join(required)}")
     head = [c.strip() for c in rows[0]]

@@ -218,80 +218,131 @@ Jacobian rows are the tool point's linear velocity and the angular velocity. Any
 def chain_kinematics(chain: SerialChain, tool: Array | None = None) -> Kinematics:
     """Batched forward kinematics and Jacobian of ``chain`` with ``tool`` (tip -> tool, 4 x 4).
 
-    The rotations are kept as their three columns, each a contiguous (B, 3) stack, so a fixed
-    rotation is one (3, 3) x (3, 3B) product and a joint turning about a coordinate axis (every
-    DH-derived chain) mixes two columns; other axes use Rodrigues' formula. A batch of 10,000
-    joint vectors costs milliseconds.
+    Everything is held component-major, one contiguous length-B row per component: the rotation
+    as ``col[k, i]`` = R[i, k] (3, 3, B), so a fixed rotation is one (3, 3) x (3, 3B) product (or a
+    relabelling of columns for a signed permutation), a joint turning about a coordinate axis
+    (every DH-derived chain) mixes two columns, other axes use Rodrigues' formula. The Jacobian is
+    built as (6, N, B) and returned as its (B, 6, N) view. A batch of 10,000 joint vectors costs
+    a few milliseconds.
     """
     t_tool = chain.tip @ (np.eye(4) if tool is None else np.asarray(tool, dtype=float))
-    prepared = []
+    steps: list[_Step] = []
     for joint in chain.joints:
-        k = se3.skew(joint.axis)
-        big = int(np.argmax(np.abs(joint.axis)))
-        aligned = abs(abs(joint.axis[big]) - 1.0) < 1e-12
-        # About +-e_big the columns (i, j) = the other two, in cyclic order, turn: ci' = c ci + s cj,
-        # cj' = c cj - s ci (s negated for -e_big).
-        cols = ((big, (big + 1) % 3, (big + 2) % 3, float(np.sign(joint.axis[big]))) if aligned else None)
-        rp = joint.placement[:3, :3]
-        prepared.append((None if np.array_equal(rp, np.eye(3)) else rp.T.copy(), joint.placement[:3, 3].copy(),
-                         k.T.copy(), (k @ k).T.copy(), joint.axis.copy(), joint.kind == "revolute", cols))
-    r_tool_t, p_tool = t_tool[:3, :3].T.copy(), t_tool[:3, 3].copy()
+        steps += [_move(joint.placement[:3, 3]), _turn(joint.placement[:3, :3]), _joint_step(joint.axis, joint.kind)]
+    steps += [_move(t_tool[:3, 3]), _turn(t_tool[:3, :3])]
     n = chain.dof
+    revolute = np.array([j.kind == "revolute" for j in chain.joints])
 
     def kinematics(q: Array) -> tuple[Array, Array]:
-        q = np.asarray(q, dtype=float).reshape(-1, n)
-        b = q.shape[0]
-        # col[k] is column k of every rotation: (3, B, 3); rot @ M is M^T applied across columns.
-        col = np.zeros((3, b, 3))
-        col[0, :, 0] = col[1, :, 1] = col[2, :, 2] = 1.0
-        pos = np.zeros((b, 3))
-        axes = np.empty((b, n, 3))
-        origins = np.empty((b, n, 3))
-        revolute = np.zeros(n, dtype=bool)
-        for j, (rp_t, tp, k_t, kk_t, axis, is_rev, cols) in enumerate(prepared):
-            pos = pos + (tp @ col.reshape(3, -1)).reshape(b, 3)
-            if rp_t is not None:
-                col = (rp_t @ col.reshape(3, -1)).reshape(3, b, 3)
-            origins[:, j] = pos
-            revolute[j] = is_rev
-            if cols is not None:
-                big, ci, cj, sign = cols
-                axes[:, j] = sign * col[big]
-            else:
-                axes[:, j] = (axis @ col.reshape(3, -1)).reshape(b, 3)
-            if is_rev and cols is not None:
-                s = sign * np.sin(q[:, j])[:, None]
-                c = np.cos(q[:, j])[:, None]
-                a, bb = col[ci], col[cj]
-                col[ci], col[cj] = c * a + s * bb, c * bb - s * a
-            elif is_rev:
-                s3 = np.sin(q[:, j])[None, :, None]
-                c3 = np.cos(q[:, j])[None, :, None]
-                flat = col.reshape(3, -1)
-                col = col + s3 * (k_t @ flat).reshape(3, b, 3) + (1.0 - c3) * (kk_t @ flat).reshape(3, b, 3)
-            else:
-                pos = pos + q[:, j, None] * axes[:, j]
-        pos = pos + (p_tool @ col.reshape(3, -1)).reshape(b, 3)
-        col = (r_tool_t @ col.reshape(3, -1)).reshape(3, b, 3)
-        rot = col.transpose(1, 2, 0)
+        qt = np.asarray(q, dtype=float).reshape(-1, n).T
+        b = qt.shape[1]
+        state = _State(b, n, qt)
+        for step in steps:
+            step(state)
+        col, pos = state.col, state.pos
         pose = np.zeros((b, 4, 4))
-        pose[:, :3, :3] = rot
-        pose[:, :3, 3] = pos
+        pose[:, :3, :3] = col.transpose(2, 1, 0)
+        pose[:, :3, 3] = pos.T
         pose[:, 3, 3] = 1.0
-        jac = np.zeros((b, 6, n))
-        # axis x (tool point - joint origin) for revolute joints, written out: np.cross on large
-        # stacks costs more than the whole forward kinematics.
-        lever = pos[:, None, :] - origins
-        ax, ay, az = axes[:, :, 0], axes[:, :, 1], axes[:, :, 2]
-        lx, ly, lz = lever[:, :, 0], lever[:, :, 1], lever[:, :, 2]
-        rev = revolute[None, :]
-        jac[:, 0] = np.where(rev, ay * lz - az * ly, ax)
-        jac[:, 1] = np.where(rev, az * lx - ax * lz, ay)
-        jac[:, 2] = np.where(rev, ax * ly - ay * lx, az)
-        jac[:, 3:] = np.where(rev[:, None, :], axes.transpose(0, 2, 1), 0.0)
-        return pose, jac
+        ax, ay, az = state.axes
+        # axis x (tool point - joint origin) for revolute joints, written out per component.
+        lx, ly, lz = pos[0] - state.origins[0], pos[1] - state.origins[1], pos[2] - state.origins[2]
+        jt = np.zeros((6, n, b))
+        jt[0], jt[1], jt[2] = ay * lz - az * ly, az * lx - ax * lz, ax * ly - ay * lx
+        jt[3:] = state.axes
+        if not revolute.all():
+            jt[:3, ~revolute] = state.axes[:, ~revolute]
+            jt[3:, ~revolute] = 0.0
+        return pose, jt.transpose(2, 0, 1)
 
     return kinematics
+
+
+class _State:
+    """The running transform of :func:`chain_kinematics`, component-major (see there)."""
+
+    def __init__(self, b: int, n: int, qt: Array) -> None:
+        self.col = np.zeros((3, 3, b))
+        self.col[0, 0] = self.col[1, 1] = self.col[2, 2] = 1.0
+        self.pos = np.zeros((3, b))
+        self.axes = np.empty((3, n, b))
+        self.origins = np.empty((3, n, b))
+        self.qt = qt
+        self.joint = 0
+
+
+_Step = Callable[[_State], None]
+
+
+def _move(offset: Array) -> _Step:
+    """pos += R offset (the placement's translation, in the current frame)."""
+    terms = [(i, float(offset[i])) for i in range(3) if abs(offset[i]) > 1e-15]
+    vector = np.asarray(offset, dtype=float).copy()
+
+    def step(s: _State) -> None:
+        if len(terms) == 3:
+            s.pos = s.pos + (vector @ s.col.reshape(3, -1)).reshape(s.pos.shape)
+        else:
+            for i, v in terms:
+                s.pos = s.pos + v * s.col[i]
+
+    return step
+
+
+def _turn(rotation: Array) -> _Step:
+    """R = R rotation: nothing for the identity, a relabelling of columns for a signed permutation
+    (DH twists of +-90 deg, to 1e-15), else one small matrix product."""
+    r = np.asarray(rotation, dtype=float)
+    a = np.abs(r)
+    if np.allclose(r, np.eye(3), rtol=0.0, atol=1e-15):
+        return lambda s: None
+    if np.all((a < 1e-15) | (np.abs(a - 1.0) < 1e-15)):
+        perm = np.argmax(a, axis=0)
+        signs = np.sign(r[perm, np.arange(3)])
+
+        def relabel(s: _State) -> None:
+            s.col = s.col[perm] * signs[:, None, None] if np.any(signs < 0) else s.col[perm]
+
+        return relabel
+    r_t = r.T.copy()
+
+    def product(s: _State) -> None:
+        s.col = (r_t @ s.col.reshape(3, -1)).reshape(s.col.shape)
+
+    return product
+
+
+def _joint_step(axis: Array, kind: str) -> _Step:
+    """Record the joint's origin and axis, then turn (revolute) or slide (prismatic) by q."""
+    axis = np.asarray(axis, dtype=float)
+    big = int(np.argmax(np.abs(axis)))
+    aligned = abs(abs(axis[big]) - 1.0) < 1e-12
+    sign = float(np.sign(axis[big]))
+    ci, cj = (big + 1) % 3, (big + 2) % 3
+    k_t, kk_t = se3.skew(axis).T.copy(), (se3.skew(axis) @ se3.skew(axis)).T.copy()
+
+    def step(s: _State) -> None:
+        j = s.joint
+        s.joint += 1
+        s.origins[:, j] = s.pos
+        ax = sign * s.col[big] if aligned else (axis @ s.col.reshape(3, -1)).reshape(s.pos.shape)
+        s.axes[:, j] = ax
+        q = s.qt[j]
+        if kind != "revolute":
+            s.pos = s.pos + q * ax
+        elif aligned:
+            # About +-e_big the other two columns, in cyclic order, turn: ci' = c ci + s cj,
+            # cj' = c cj - s ci (s negated for -e_big).
+            sn, cs = sign * np.sin(q), np.cos(q)
+            a, b = s.col[ci].copy(), s.col[cj]  # s.col is this state's own array
+            s.col[ci] = cs * a + sn * b
+            s.col[cj] = cs * b - sn * a
+        else:
+            flat = s.col.reshape(3, -1)
+            s.col = (s.col + np.sin(q) * (k_t @ flat).reshape(s.col.shape)
+                     + (1.0 - np.cos(q)) * (kk_t @ flat).reshape(s.col.shape))
+
+    return step
 
 
 @dataclass(frozen=True)
@@ -320,12 +371,14 @@ def solve_batch(
     length_scale: float = 0.5,
     damping: float = 0.05,
     max_iterations: int = 100,
+    patience: int = 10,
 ) -> BatchIKResult:
     """Damped least squares for every target at once: position targets (P, 3) or poses (P, 4, 4).
 
     ``seeds`` is (P, N), one start per target. Each iteration evaluates ``kinematics`` on the
     targets still running and solves their 3 x 3 (or 6 x 6) damped systems as one stack; a target
-    stops when it converges or stops improving (held off by a limit or out of reach).
+    stops when it converges or stops improving (held off by a limit or out of reach): when its
+    error is above half of what it was ``patience`` iterations before.
     """
     t = np.asarray(targets, dtype=float)
     full = t.ndim == 3
@@ -338,47 +391,62 @@ def solve_batch(
     re = np.zeros(p_count)
     iterations = np.zeros(p_count, dtype=int)
     converged = np.zeros(p_count, dtype=bool)
-    # The rows still running, compacted: their target index, joints, targets and last 11 weighted
-    # errors (a ring buffer; slot (it + 1) % 11 holds the error of 10 iterations before).
+    # The rows still running, compacted: their target index, joints, targets and last patience + 1
+    # weighted errors (a ring buffer; slot (it + 1) % slots holds the error of patience iterations before).
     active = np.arange(p_count)
     qa, ta = q.copy(), t
-    history = np.full((p_count, 11), np.inf)
-    eye = np.eye(m)
-    for it in range(1, max_iterations + 2):
-        pose, jac = kinematics(qa)
+    slots = int(patience) + 1
+    history = np.full((p_count, slots), np.inf)
+    def iterate(qc: Array, tc: Array, hc: Array, it: int) -> tuple[Array, Array, np.ndarray, np.ndarray, Array]:
+        """One iteration on a chunk of rows: position and rotation errors, converged, finished,
+        and the joints after the step (the finished rows' unchanged); ``hc`` is updated."""
+        pose, jac = kinematics(qc)
         if full:
-            e = np.concatenate([ta[:, :3, 3] - pose[:, :3, 3],
-                                se3.log3(ta[:, :3, :3] @ pose[:, :3, :3].transpose(0, 2, 1))], axis=1)
+            e = np.concatenate([tc[:, :3, 3] - pose[:, :3, 3],
+                                se3.log3(tc[:, :3, :3] @ pose[:, :3, :3].transpose(0, 2, 1))], axis=1)
         else:
-            e = ta - pose[:, :3, 3]
-        pe_a = np.linalg.norm(e[:, :3], axis=1)
-        re_a = np.linalg.norm(e[:, 3:], axis=1) if full else np.zeros(active.size)
-        done = (pe_a < tol) & (re_a < rot_tol)
+            e = tc - pose[:, :3, 3]
+        pe_c = np.linalg.norm(e[:, :3], axis=1)
+        re_c = np.linalg.norm(e[:, 3:], axis=1) if full else np.zeros(qc.shape[0])
+        done = (pe_c < tol) & (re_c < rot_tol)
         ew = e * weight
         norm = np.linalg.norm(ew, axis=1)
-        history[:, it % 11] = norm
-        stalled = (it > 12) & (norm > 0.5 * history[:, (it + 1) % 11])
+        hc[:, it % slots] = norm
+        stalled = (it > slots) & (norm > 0.5 * hc[:, (it + 1) % slots])
         finish = done | stalled | (it > max_iterations)
+        go: slice | np.ndarray = slice(None) if not finish.any() else np.flatnonzero(~finish)
+        moved = qc.copy()
+        if not isinstance(go, np.ndarray) or go.size:
+            # Component-major (m, N, B) weighted Jacobian: chain_kinematics' own layout (a free transpose).
+            jw = jac.transpose(1, 2, 0)[:m][:, :, go] * weight[:, None, None]
+            ewt, lam = ew[go].T, damping**2 * np.minimum(1.0, norm[go])
+            qg = qc[go]
+            step = _dls_step(jw, ewt, lam)
+            # A joint at a limit that the step pushes further out is held there and the step taken
+            # with the other joints (an active set), instead of losing that part of the step.
+            blocked = ((qg <= lo) & (step < 0)) | ((qg >= hi) & (step > 0))
+            rows = np.flatnonzero(blocked.any(axis=1))
+            if rows.size:
+                free = ~blocked[rows]
+                step[rows] = _dls_step(jw[:, :, rows] * free.T[None], ewt[:, rows], lam[rows]) * free
+            moved[go] = np.clip(qg + step, lo, hi)
+        return pe_c, re_c, done, finish, moved
+
+    for it in range(1, max_iterations + 2):
+        # In chunks whose stacks stay in cache (about twice as fast per row as 10,000 at once).
+        parts = [iterate(qa[s:s + CHUNK], ta[s:s + CHUNK], history[s:s + CHUNK], it)
+                 for s in range(0, active.size, CHUNK)]
+        pe_a, re_a, done, finish, moved = (parts[0] if len(parts) == 1 else
+                                           tuple(np.concatenate(x) for x in zip(*parts, strict=True)))
         if finish.any():
             rows = active[finish]
             q[rows], pe[rows], re[rows] = qa[finish], pe_a[finish], re_a[finish]
             iterations[rows], converged[rows] = it, done[finish]
             keep = ~finish
-            active, qa, ta, history = active[keep], qa[keep], ta[keep], history[keep]
-            ew, norm, jac = ew[keep], norm[keep], jac[keep]
+            active, moved, ta, history = active[keep], moved[keep], ta[keep], history[keep]
             if active.size == 0:
                 break
-        jw = jac[:, :m] * weight[None, :, None]
-        lam = damping**2 * np.minimum(1.0, norm)
-        step = _dls_step(jw, ew, lam, eye)
-        # A joint at a limit that the step pushes further out is held there and the step taken
-        # with the other joints (an active set), instead of losing that part of the step.
-        blocked = ((qa <= lo) & (step < 0)) | ((qa >= hi) & (step > 0))
-        rows = np.flatnonzero(blocked.any(axis=1))
-        if rows.size:
-            free = ~blocked[rows]
-            step[rows] = _dls_step(jw[rows] * free[:, None, :], ew[rows], lam[rows], eye) * free
-        qa = np.clip(qa + step, lo, hi)
+        qa = moved
     return BatchIKResult(q, pe, re, iterations, converged, np.zeros(p_count, dtype=int))
 
 
@@ -402,40 +470,68 @@ def solve_multistart(
     converged targets once more. Several starts of one target run at once as (target, start) pairs
     (at most ``pairs`` rows per batch); per target the first converged answer is kept, else the one
     with the lowest error. "Nearest" compares positions, and for pose targets also orientations
-    (:data:`NEAR_SCALE` metres per radian).
+    (:data:`NEAR_SCALE` metres per radian). A start near a solution (a neighbour's, the nearest
+    sample target's) is given :data:`PATIENCE` iterations to halve its error, a shared start
+    :data:`FAR_PATIENCE`, a target's own seed :data:`OWN_PATIENCE`.
 
     Without ``own`` and with more than ``2 * sample`` targets, a sample of them is solved first and
     every target starts from its nearest solved sample target's joints."""
     t = np.asarray(targets, dtype=float)
     shared = np.atleast_2d(np.asarray(seeds, dtype=float))
+    settings = (sample, pairs, neighbours, per_round)
     n_t = t.shape[0]
     if own is None and n_t > 2 * sample:
         # Many unseeded targets: solve an evenly spaced sample from every shared start, then start
         # each target from the solution of its nearest solved sample target (a few iterations
         # instead of a long walk from a distant start, and neighbours share a configuration).
         picked = np.unique(np.linspace(0, n_t - 1, sample).astype(int))
-        first = solve_multistart(kinematics, t[picked], shared, lower, upper, None, sample, pairs, neighbours,
-                                 per_round, **options)
+        first = _multistart(kinematics, t[picked], shared, lower, upper, None, FAR_PATIENCE, settings, options)
         if first.converged.any():
             pool = picked[first.converged]
             points = _points(t, NEAR_SCALE)
             near = np.searchsorted(picked, _nearest(points, pool, np.arange(n_t)))
-            res = solve_multistart(kinematics, t, shared, lower, upper, first.q[near], sample, pairs, neighbours,
-                                   per_round, **options)
+            res = _multistart(kinematics, t, shared, lower, upper, first.q[near], PATIENCE, settings, options)
             # Report the start configuration the answer descends from: the sample's, or a shared one.
             origin = np.where(res.seed_index == 0, first.seed_index[near], res.seed_index - 1)
             return replace(res, seed_index=origin)
+    return _multistart(kinematics, t, shared, lower, upper, own, OWN_PATIENCE if own is not None else FAR_PATIENCE,
+                       settings, options)
+
+
+CHUNK = 2048
+"""Rows per evaluation in :func:`solve_batch`."""
+
+PATIENCE = 5
+"""Iterations a start near a solution is given to halve its error before the next start is tried:
+from there converging starts halve it every iteration or two; one that has not is held off by a
+limit or heads for another configuration."""
+
+FAR_PATIENCE = 6
+"""The same for the shared start configurations: far from a solution the first steps gain less
+(10,000 unseeded IRB120 poses: 5 loses 7 targets that 6 solves; 10 costs a third more evaluations)."""
+
+OWN_PATIENCE = 10
+"""The same for a target's own seed: it chooses the configuration, so it is given more room."""
+
+
+def _multistart(kinematics: Kinematics, t: Array, shared: Array, lower: Array, upper: Array, own: Array | None,
+                patience: int, settings: tuple[int, int, int, int], options: dict[str, float]) -> BatchIKResult:
+    """:func:`solve_multistart` without the sampling, the first start given ``patience``."""
+    _, pairs, neighbours, per_round = settings
+    n_t = t.shape[0]
     first_start = np.asarray(own, dtype=float) if own is not None else np.broadcast_to(shared[0], (n_t, shared.shape[1]))
     rest = shared if own is not None else shared[1:]
     offset = 1 if own is not None else 0  # seed_index of rest[k] is k + 1
-    res = solve_batch(kinematics, t, first_start, lower, upper, **options)  # type: ignore[arg-type]
+    res = solve_batch(kinematics, t, first_start, lower, upper, **options, patience=patience)  # type: ignore[arg-type]
     best = replace(res, seed_index=np.zeros(n_t, dtype=int))
     todo = np.flatnonzero(~best.converged)
+    near_options = {**options, "patience": PATIENCE}
+    far_options = {**options, "patience": FAR_PATIENCE}
     # From the solutions of the nearest solved targets (a few at once): neighbours share a
     # configuration, and a start that close converges in a few iterations.
     points = _points(t, NEAR_SCALE)
     best, todo = _from_neighbours(kinematics, t, points, best, todo, lower, upper, neighbours,
-                                  len(rest) + offset, options)
+                                  len(rest) + offset, near_options)
     # The other shared starts, several at once for the targets left: (target, start) pairs in one
     # batch, at most ``pairs`` rows, keeping per target the first start that converges (or the best).
     k = 0
@@ -444,22 +540,57 @@ def solve_multistart(
         starts = rest[k:k + group]
         rep_t = np.repeat(todo, group)
         sub = solve_batch(kinematics, t[rep_t], np.tile(starts, (todo.size, 1)), lower, upper,
-                          **options)  # type: ignore[arg-type]
+                          **far_options)  # type: ignore[arg-type]
         pick, rows = _first_converged(sub, todo.size, group)
         best = _merge(best, todo, sub, rows, k + offset + pick)
         todo = np.flatnonzero(~best.converged)
         k += group
     # Then from the nearest solved targets once more (the solved set grew).
     best, todo = _from_neighbours(kinematics, t, points, best, todo, lower, upper, neighbours,
-                                  len(rest) + offset + 1, options)
+                                  len(rest) + offset + 1, near_options)
     return best
 
 
-def _dls_step(jw: Array, ew: Array, lam: Array, eye: Array) -> Array:
-    """Damped least-squares steps J^T (J J^T + lam I)^-1 e for stacked (B, m, N) Jacobians."""
-    a = jw @ jw.transpose(0, 2, 1) + lam[:, None, None] * eye
-    out: Array = (jw.transpose(0, 2, 1) @ np.linalg.solve(a, ew[:, :, None]))[:, :, 0]
+def _dls_step(jw: Array, ew: Array, lam: Array) -> Array:
+    """Damped least-squares steps J^T (J J^T + lam I)^-1 e, (B, N), for component-major Jacobians
+    ``jw`` (m, N, B) and errors ``ew`` (m, B). Large stacks form and solve the m x m systems
+    across the stack (several times faster than a stacked LAPACK solve); small ones, where the
+    count of numpy calls is what costs, in a few stacked calls."""
+    m, _, b = jw.shape
+    if b < SMALL_STACK:
+        j = jw.transpose(2, 0, 1)
+        a = j @ j.transpose(0, 2, 1)
+        a[:, np.arange(m), np.arange(m)] += lam[:, None]
+        small: Array = (j.transpose(0, 2, 1) @ np.linalg.solve(a, ew.T[:, :, None]))[:, :, 0]
+        return small
+    a = np.empty((m, m, b))
+    for i in range(m):
+        for k in range(i, m):
+            a[i, k] = a[k, i] = np.einsum("nb,nb->b", jw[i], jw[k])
+        a[i, i] += lam
+    out: Array = np.einsum("mnb,mb->bn", jw, _spd_solve(a, ew))
     return out
+
+
+SMALL_STACK = 512
+"""Below this many rows :func:`_dls_step` uses stacked LAPACK solves (measured crossover)."""
+
+
+def _spd_solve(a: Array, b: Array) -> Array:
+    """x (m, B) with a x = b for symmetric positive definite stacks a (m, m, B), b (m, B):
+    Gaussian elimination without pivoting (stable for these matrices), vectorised over the stack."""
+    a, x = a.copy(), b.copy()
+    m = a.shape[0]
+    for j in range(m - 1):
+        # The damping keeps the pivots positive; the floor only stops a division by zero.
+        factor = a[j + 1:, j] / np.maximum(a[j, j], 1e-300)
+        a[j + 1:, j + 1:] -= factor[:, None] * a[j, j + 1:][None]
+        x[j + 1:] -= factor * x[j]
+    for j in reversed(range(m)):
+        if j + 1 < m:
+            x[j] -= np.einsum("kb,kb->b", a[j, j + 1:], x[j + 1:])
+        x[j] /= np.maximum(a[j, j], 1e-300)
+    return x
 
 
 NEAR_SCALE = 0.25
@@ -543,17 +674,18 @@ def _points(targets: Array, length_scale: float = 0.5) -> Array:
     return out
 
 
-def _nearest_k(points: Array, pool: np.ndarray, query: np.ndarray, k: int, chunk: int = 256) -> np.ndarray:
+def _nearest_k(points: Array, pool: np.ndarray, query: np.ndarray, k: int, chunk: int = 512) -> np.ndarray:
     """For each ``query`` index the ``pool`` indices of its ``k`` nearest points, nearest first (Q, k)."""
     out = np.empty((query.size, k), dtype=int)
     ref = points[pool]
     ref2 = np.sum(ref**2, axis=1)
     for s in range(0, query.size, chunk):
         d = ref2[None, :] - 2.0 * points[query[s:s + chunk]] @ ref.T
-        part = np.argpartition(d, k - 1, axis=1)[:, :k] if k < pool.size else np.broadcast_to(
-            np.arange(pool.size), (d.shape[0], pool.size))
-        order = np.argsort(np.take_along_axis(d, part, axis=1), axis=1)
-        out[s:s + chunk] = pool[np.take_along_axis(part, order, axis=1)]
+        rows = np.arange(d.shape[0])
+        for j in range(k):  # k argmins: several times faster than an argpartition for small k
+            nearest = np.argmin(d, axis=1)
+            out[s:s + chunk, j] = pool[nearest]
+            d[rows, nearest] = np.inf
     return out
 
 
