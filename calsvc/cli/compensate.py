@@ -293,8 +293,10 @@ def run_compensate(args: argparse.Namespace) -> int:
     notes: list[str] = []
     if not seeded:
         mid = np.degrees(0.5 * (np.maximum(start.lower, -np.pi) + np.minimum(start.upper, np.pi)))
-        notes.append("no seed columns (q1..qN or the joint names): the solver picks the configuration, starting "
-                     f"from the middle of the joint ranges (q = {', '.join(f'{v:.0f}' for v in mid)} deg)"
+        how = ("of the nominal arm's closed-form solutions, the one nearest the middle of the joint ranges"
+               if result.closed_form else "starting from the middle of the joint ranges")
+        notes.append(f"no seed columns (q1..qN or the joint names): the solver picks the configuration, {how} "
+                     f"(q = {', '.join(f'{v:.0f}' for v in mid)} deg)"
                      + (f"; {other} targets were reached only from another start configuration, so the "
                         "configuration may change between targets" if other else "")
                      + ": give seed columns to choose it")

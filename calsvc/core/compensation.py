@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calsvc.core import ik, se3
+from calsvc.core import closedform, ik, se3
 from calsvc.core.chain import SerialChain
 from calsvc.core.se3 import Array
 
@@ -100,8 +100,12 @@ class Compensated:
     """(P,) predicted position error (m) at the desired targets after compensation."""
     converged: np.ndarray
     seed_index: np.ndarray | None = None
-    """(P,) which start each IK answer came from: 0 is the target's own seed (or the first shared
-    start configuration); higher values are other start configurations, then nearest solved targets."""
+    """(P,) which start each IK answer came from: 0 is the target's own seed (or, unseeded, the
+    closed-form start or the first shared start configuration); higher values are other start
+    configurations, then nearest solved targets."""
+    closed_form: bool = False
+    """Unseeded pose targets started from the nominal arm's closed-form solution nearest the middle
+    of the joint ranges (:func:`closed_form_starts`)."""
 
 
 def to_base(model: CompensationModel, targets: Array, frame: str = "base") -> Array:
@@ -130,6 +134,21 @@ def _seeds(chain: SerialChain, seeds: Array | None, n: int) -> tuple[Array | Non
     return None, np.vstack([arr, spread])
 
 
+def closed_form_starts(chain: SerialChain, tool: Array, targets: Array, lower: Array, upper: Array
+                       ) -> Array | None:
+    """Start joints (P, N) for tool poses (P, 4, 4): of the closed-form solutions of ``chain`` with
+    ``tool`` (:mod:`calsvc.core.closedform`: an arm with a spherical wrist), the one within the
+    limits nearest the middle of the joint ranges (the first shared start); that middle where
+    none is. None for position targets or a chain of another structure."""
+    structure = closedform.arm(chain, tool) if targets.ndim == 3 else None
+    if structure is None:
+        return None
+    mid = ik.spread_seeds(lower, upper, 1)[0]
+    q, ok = closedform.nearest_within(closedform.solutions(structure, targets), mid, lower, upper)
+    result: Array = np.where(ok[:, None], q, mid)
+    return result
+
+
 def _solve(kin: ik.Kinematics, chain: SerialChain, targets: Array, own: Array | None, shared: Array
            ) -> ik.BatchIKResult:
     if targets.ndim == 2:
@@ -153,13 +172,18 @@ def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | No
     t = np.asarray(targets, dtype=float)
     n = t.shape[0]
     own, shared = _seeds(model.calibrated, seeds, n)
+    closed = None
+    if own is None:
+        # The nominal arm's closed form is a few steps from the calibrated one's solution.
+        own = closed = closed_form_starts(model.nominal, model.tool, t, model.calibrated.lower,
+                                          model.calibrated.upper)
     res = _solve(model.real_kinematics(), model.calibrated, t, own, shared)
     q = model.commands_for(res.q)
     reached = model.real_tools(q)
     residual = np.linalg.norm(reached[:, :3, 3] - _position(t), axis=1)
     # The command for a deflecting joint differs from the IK solution: it too must be in range.
     ok = res.converged & model.calibrated.within_limits(q)
-    return Compensated(q, t, residual, ok, res.seed_index)
+    return Compensated(q, t, residual, ok, res.seed_index, closed is not None)
 
 
 def filtered_targets(
@@ -174,6 +198,10 @@ def filtered_targets(
     d = np.asarray(desired, dtype=float)
     n = d.shape[0]
     own, shared = _seeds(model.nominal, seeds, n)
+    closed = None
+    if own is None:
+        own = closed = closed_form_starts(model.nominal, model.controller_tool, d, model.nominal.lower,
+                                          model.nominal.upper)
     nominal_kin = ik.chain_kinematics(model.nominal, model.controller_tool)
     sent = d.copy()
     first = _solve(nominal_kin, model.nominal, sent, own, shared)
@@ -205,7 +233,7 @@ def filtered_targets(
     q = final.q
     residual = np.linalg.norm(model.real_tools(q)[:, :3, 3] - _position(d), axis=1)
     ok = residual < max(tol, 1e-6)
-    return Compensated(q, sent, residual, ok, seed_index)
+    return Compensated(q, sent, residual, ok, seed_index, closed is not None)
 
 
 def apply_region_offsets(targets: Array, offsets: Array) -> Array:

@@ -1,0 +1,243 @@
+"""Closed-form inverse kinematics of the common industrial arm: every configuration at once.
+
+Most six-axis industrial robots (ABB IRB, KUKA KR, Fanuc, Yaskawa, ...) have a base axis
+perpendicular to a shoulder axis, an elbow axis parallel to the shoulder, and a spherical wrist
+(the last three axes through one point). For such a chain the wrist centre fixes the first three
+joints and the orientation the last three, each by a one-angle equation: up to 8 solutions per
+tool pose (shoulder front/back, elbow up/down, wrist flip). They are computed here from the
+chain's geometry at zero joint values, as rotations about its axes (the product of exponentials
+with Paden-Kahan subproblems), so no Denavit-Hartenberg convention or per-robot table is
+assumed. :func:`solutions` is exact for a chain of exactly that structure (a nominal model); a
+calibrated chain departs from it by its errors, so its answers (for the ideal arm nearest it) are
+starts for :mod:`calsvc.core.ik`'s iterations, a few steps from a solution.
+
+Everything is vectorised over the targets: 10,000 poses take milliseconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calsvc.core import se3
+from calsvc.core.chain import SerialChain
+from calsvc.core.se3 import Array
+
+ANGLE_TOLERANCE = 0.01
+"""rad: how far the axes may be from perpendicular / parallel for the structure (a calibrated
+chain departs from its nominal one by about a milliradian)."""
+
+WRIST_TOLERANCE = 0.002
+"""m: how far the wrist axes may pass from one point."""
+
+
+@dataclass(frozen=True)
+class Arm:
+    """The ideal arm nearest a chain: its axes (directions a, points c) at zero joint values, base
+    frame, made exactly perpendicular / parallel / concurrent, and the tool pose."""
+
+    a: Array
+    """(6, 3) axis directions"""
+    c: Array
+    """(6, 3) a point on each axis (axes 4-6: the wrist centre)"""
+    wrist: Array
+    """(3,) wrist centre at zero joint values"""
+    tool0: Array
+    """(4, 4) tool pose at zero joint values"""
+
+
+def arm(chain: SerialChain, tool: Array | None = None) -> Arm | None:
+    """The ideal arm nearest ``chain`` with ``tool`` (tip -> tool), or None for another structure.
+
+    A nominal chain of the structure is its own ideal arm (its solutions are exact); a calibrated
+    one is within :data:`ANGLE_TOLERANCE` and :data:`WRIST_TOLERANCE` of its ideal arm, whose
+    solutions are then a fraction of a millimetre from its own."""
+    if chain.dof != 6 or not chain.revolute.all():
+        return None
+    frames, tip = chain.frames(np.zeros((1, 6)))
+    a = np.array([frames[0, j, :3, :3] @ joint.axis for j, joint in enumerate(chain.joints)])
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    c = frames[0, :, :3, 3].copy()
+    wrist = _closest_point(c[3:], a[3:])
+    concurrent = all(np.linalg.norm(np.cross(wrist - c[j], a[j])) < WRIST_TOLERANCE for j in (3, 4, 5))
+    if not (concurrent and abs(a[0] @ a[1]) < ANGLE_TOLERANCE and np.linalg.norm(np.cross(a[1], a[2])) < ANGLE_TOLERANCE
+            and abs(a[3] @ a[4]) < ANGLE_TOLERANCE and abs(a[4] @ a[5]) < ANGLE_TOLERANCE):
+        return None
+    # Snap: shoulder perpendicular to the base axis, elbow parallel to the shoulder, wrist axes
+    # through one point, the middle one perpendicular to its neighbours.
+    a[1] = _unit(a[1] - (a[1] @ a[0]) * a[0])
+    a[2] = a[1] if a[2] @ a[1] > 0 else -a[1]
+    a[4] = _unit(a[4] - (a[4] @ a[3]) * a[3])
+    a[5] = _unit(a[5] - (a[5] @ a[4]) * a[4])
+    c[3:] = wrist
+    return Arm(a, c, wrist, tip[0] @ (np.eye(4) if tool is None else np.asarray(tool, dtype=float)))
+
+
+def _unit(v: Array) -> Array:
+    out: Array = v / np.linalg.norm(v)
+    return out
+
+
+def solutions(structure: Arm, targets: Array) -> Array:
+    """All 8 joint solutions (P, 8, 6) for tool poses (P, 4, 4), NaN where a branch has none.
+
+    Branch k: bit 0 the shoulder (base turned by about pi), bit 1 the elbow, bit 2 the wrist flip.
+    Angles are in (-pi, pi]; the caller chooses among them and their 2 pi multiples. Vectors are
+    held component-major, (3, P)."""
+    s = structure
+    t = np.asarray(targets, dtype=float)
+    n = t.shape[0]
+    out = np.full((n, 8, 6), np.nan)
+    a, c = s.a, s.c[:, :, None]
+    # The wrist centre is fixed in the last link, so it sits at target @ tool0^-1 @ wrist.
+    w = (t @ (se3.inverse(s.tool0) @ np.append(s.wrist, 1.0)))[:, :3].T
+    # The wrist has to make (R1 R2 R3)^-1 R_target R_tool0^-1; only its action on a6 and on a
+    # direction x perpendicular to a6 is needed, so those two vectors are carried.
+    x = np.cross(a[5], a[4])
+    x /= np.linalg.norm(x)
+    m = t[:, :3, :3] @ s.tool0[:3, :3].T
+    m6, mx = (m @ a[5]).T, (m @ x).T
+    # Joint 1: turning back by q1 brings the wrist centre to its zero-pose height along axis 2
+    # (rotations about axes 2 and 3 keep that component).
+    v = w - c[0]
+    for i1, q1 in enumerate(_wrap(q) for q in _angles_back(a[0], v, a[1], (s.wrist - s.c[0]) @ a[1])):
+        back1 = _Turn(a[0], -q1)
+        w1 = c[0] + back1(v)
+        # Joint 3: the distance from axis 2 to the wrist centre, set by the elbow alone.
+        for i3, q3 in enumerate(_wrap(q) for q in _elbow(s, w1)):
+            p3 = c[2] + _Turn(a[2], q3)(np.broadcast_to((s.wrist - s.c[2])[:, None], w1.shape))
+            q2, (cos2, sin2) = _turn_between(a[1], p3 - c[1], w1 - c[1])
+            back = (back1, _Turn(a[1], cos_sin=(cos2, -sin2)), _Turn(a[2], -q3))
+            t6, tx = m6, mx
+            for turn in back:
+                t6, tx = turn(t6), turn(tx)
+            for iw, (q4, q5, q6) in enumerate(_wrist(a[3], a[4], a[5], x, t6, tx)):
+                out[:, i1 + 2 * i3 + 4 * iw] = np.stack([q1, q2, q3, q4, q5, q6], axis=1)
+    return out
+
+
+def nearest_within(solved: Array, reference: Array, lower: Array, upper: Array) -> tuple[Array, np.ndarray]:
+    """Per target the solution (with joints shifted by 2 pi multiples) within the limits that is
+    nearest ``reference`` (N,) in joint space, and whether there was one (P,)."""
+    shifted = _shift_into(solved, reference, lower, upper)
+    inside = np.all((shifted >= lower) & (shifted <= upper), axis=2)
+    dist = np.where(inside, np.sum((shifted - reference) ** 2, axis=2), np.inf)
+    best = np.argmin(dist, axis=1)
+    rows = np.arange(solved.shape[0])
+    return shifted[rows, best], np.isfinite(dist[rows, best])
+
+
+def _shift_into(q: Array, reference: Array, lower: Array, upper: Array) -> Array:
+    """Each angle of a joint with more than (-pi, pi] of range moved by a multiple of 2 pi to the
+    value nearest ``reference`` inside the limits where there is one."""
+    out = q.copy()
+    wide = np.flatnonzero((lower < -np.pi) | (upper > np.pi))
+    if wide.size == 0:
+        return out
+    lo, hi, ref = lower[wide], upper[wide], reference[wide]
+    near = q[..., wide] + 2 * np.pi * np.round((ref - q[..., wide]) / (2 * np.pi))
+    for step in (-1.0, 1.0):  # the nearest may be just outside while a neighbour turn is inside
+        other = near + step * 2 * np.pi
+        near = np.where(((near < lo) | (near > hi)) & (other >= lo) & (other <= hi), other, near)
+    out[..., wide] = near
+    return out
+
+
+def _closest_point(points: Array, directions: Array) -> Array:
+    """The point nearest (least squares) to the lines through ``points`` along ``directions``."""
+    a = np.zeros((3, 3))
+    b = np.zeros(3)
+    for p, d in zip(points, directions, strict=True):
+        m = np.eye(3) - np.outer(d, d)
+        a += m
+        b += m @ p
+    result: Array = np.asarray(np.linalg.solve(a, b), dtype=float)
+    return result
+
+
+class _Turn:
+    """Rotation about a unit axis by angles (P,) (or by the angles of cosines and sines), applied
+    to vectors (3, P) (Rodrigues)."""
+
+    def __init__(self, axis: Array, angle: Array | None = None, cos_sin: tuple[Array, Array] | None = None) -> None:
+        self.axis, self.k = axis, se3.skew(axis)
+        if cos_sin is None:
+            angle = np.asarray(angle, dtype=float)
+            cos_sin = (np.cos(angle), np.sin(angle))
+        self.cos: Array = cos_sin[0]
+        self.sin: Array = cos_sin[1]
+
+    def __call__(self, v: Array) -> Array:
+        out: Array = v * self.cos + (self.k @ v) * self.sin + self.axis[:, None] * ((self.axis @ v) * (1.0 - self.cos))
+        return out
+
+
+def _solve_cos_sin(a: Array, b: Array, d: Array) -> tuple[Array, Array]:
+    """Both q with a cos q + b sin q = d (NaN where |d| > hypot(a, b))."""
+    r = np.hypot(a, b)
+    phi = np.arctan2(b, a)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        delta = np.arccos(np.where(np.abs(d) <= r * (1 + 1e-12), np.clip(d / r, -1.0, 1.0), np.nan))
+    return phi + delta, phi - delta
+
+
+def _angles_back(axis: Array, v: Array, direction: Array, d: float) -> tuple[Array, Array]:
+    """Both angles q for which v (3, P) turned about ``axis`` by -q has component d along
+    ``direction`` (perpendicular to the axis)."""
+    # (R(-q) v).e = cos q (v.e) - sin q ((axis x v).e) for e perpendicular to the axis.
+    return _solve_cos_sin(direction @ v, -(direction @ (se3.skew(axis) @ v)), np.full(v.shape[1], d))
+
+
+def _elbow(s: Arm, w1: Array) -> tuple[Array, Array]:
+    """Both elbow angles giving the wrist centre its distance to the shoulder axis (subproblem 3)."""
+    a3 = s.a[2]
+    u = s.wrist - s.c[2]  # forearm, zero pose
+    e = s.c[2] - s.c[1]  # shoulder axis -> elbow axis
+    u_p, e_p = u - (u @ a3) * a3, e - (e @ a3) * a3
+    target = w1 - s.c[1][:, None]
+    target_p = target - a3[:, None] * (a3 @ target)
+    # |e_p + R(q3) u_p|^2 = |target_p|^2 with e_p.R(q3)u_p = cos q3 (e_p.u_p) + sin q3 (e_p.(a3 x u_p))
+    d = 0.5 * (np.sum(target_p**2, axis=0) - e_p @ e_p - u_p @ u_p)
+    n = w1.shape[1]
+    return _solve_cos_sin(np.full(n, e_p @ u_p), np.full(n, e_p @ np.cross(a3, u_p)), d)
+
+
+def _turn_between(axis: Array, u: Array, v: Array) -> tuple[Array, tuple[Array, Array]]:
+    """The angle (P,) turning u onto v (3, P) about ``axis`` (subproblem 1: their projections),
+    with its cosine and sine."""
+    u_p = u - axis[:, None] * (axis @ u)
+    v_p = v - axis[:, None] * (axis @ v)
+    # (u_p x v_p).axis = v_p.(axis x u_p)
+    sin, cos = np.sum((se3.skew(axis) @ u_p) * v_p, axis=0), np.sum(u_p * v_p, axis=0)
+    norm = np.hypot(sin, cos)
+    norm[norm == 0] = 1.0
+    return np.arctan2(sin, cos), (cos / norm, sin / norm)
+
+
+def _wrist(a4: Array, a5: Array, a6: Array, x: Array, t6: Array, tx: Array) -> list[tuple[Array, Array, Array]]:
+    """Both (q4, q5, q6) with R(a4, q4) R(a5, q5) R(a6, q6) taking a6 to t6 and x to tx (3, P):
+    a4 and a6 perpendicular to a5, x perpendicular to a6."""
+    # R(a4,q4) R(a5,q5) a6 = t6 (subproblem 2): z = R(a5,q5) a6 = R(a4,-q4) t6 has z.a5 = a6.a5
+    # and z.a4 = t6.a4, and unit length.
+    cross = np.cross(a4, a5)
+    c45 = a4 @ a5
+    alpha, beta = np.linalg.solve(np.array([[1.0, c45], [c45, 1.0]]),
+                                  np.stack([a4 @ t6, np.full(t6.shape[1], a6 @ a5)]))
+    base = a4[:, None] * alpha + a5[:, None] * beta
+    gamma = np.sqrt(np.clip(1.0 - np.sum(base**2, axis=0), 0.0, None)) / np.linalg.norm(cross)
+    out = []
+    for sign in (1.0, -1.0):
+        z = base + cross[:, None] * (sign * gamma)
+        q5, (cos5, sin5) = _turn_between(a5, np.broadcast_to(a6[:, None], z.shape), z)
+        q4, (cos4, sin4) = _turn_between(a4, z, t6)
+        # q6: what is left about a6, read on x.
+        left = _Turn(a5, cos_sin=(cos5, -sin5))(_Turn(a4, cos_sin=(cos4, -sin4))(tx))
+        q6, _ = _turn_between(a6, np.broadcast_to(x[:, None], left.shape), left)
+        out.append((q4, q5, q6))
+    return out
+
+
+def _wrap(q: Array) -> Array:
+    out: Array = np.mod(q + np.pi, 2 * np.pi) - np.pi
+    return out
