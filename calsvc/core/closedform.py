@@ -79,12 +79,14 @@ def _unit(v: Array) -> Array:
     return out
 
 
-def solutions(structure: Arm, targets: Array) -> Array:
+def solutions(structure: Arm, targets: Array, slack: float = 0.0) -> Array:
     """All 8 joint solutions (P, 8, 6) for tool poses (P, 4, 4), NaN where a branch has none.
 
     Branch k: bit 0 the shoulder (base turned by about pi), bit 1 the elbow, bit 2 the wrist flip.
-    Angles are in (-pi, pi]; the caller chooses among them and their 2 pi multiples. Vectors are
-    held component-major, (3, P)."""
+    Angles are in (-pi, pi]; the caller chooses among them and their 2 pi multiples. ``slack``:
+    a target up to that fraction beyond the arm's reach (or inside its innermost reach) gets the
+    stretched (folded) arm instead of NaN, the start to take for a real arm slightly unlike its
+    ideal one. Vectors are held component-major, (3, P)."""
     s = structure
     t = np.asarray(targets, dtype=float)
     n = t.shape[0]
@@ -101,11 +103,11 @@ def solutions(structure: Arm, targets: Array) -> Array:
     # Joint 1: turning back by q1 brings the wrist centre to its zero-pose height along axis 2
     # (rotations about axes 2 and 3 keep that component).
     v = w - c[0]
-    for i1, q1 in enumerate(_wrap(q) for q in _angles_back(a[0], v, a[1], (s.wrist - s.c[0]) @ a[1])):
+    for i1, q1 in enumerate(_wrap(q) for q in _angles_back(a[0], v, a[1], (s.wrist - s.c[0]) @ a[1], slack)):
         back1 = _Turn(a[0], -q1)
         w1 = c[0] + back1(v)
         # Joint 3: the distance from axis 2 to the wrist centre, set by the elbow alone.
-        for i3, q3 in enumerate(_wrap(q) for q in _elbow(s, w1)):
+        for i3, q3 in enumerate(_wrap(q) for q in _elbow(s, w1, slack)):
             p3 = c[2] + _Turn(a[2], q3)(np.broadcast_to((s.wrist - s.c[2])[:, None], w1.shape))
             q2, (cos2, sin2) = _turn_between(a[1], p3 - c[1], w1 - c[1])
             back = (back1, _Turn(a[1], cos_sin=(cos2, -sin2)), _Turn(a[2], -q3))
@@ -120,12 +122,20 @@ def solutions(structure: Arm, targets: Array) -> Array:
 def nearest_within(solved: Array, reference: Array, lower: Array, upper: Array) -> tuple[Array, np.ndarray]:
     """Per target the solution (with joints shifted by 2 pi multiples) within the limits that is
     nearest ``reference`` (N,) in joint space, and whether there was one (P,)."""
+    ordered = ordered_within(solved, reference, lower, upper)
+    return ordered[:, 0], np.all(np.isfinite(ordered[:, 0]), axis=1)
+
+
+def ordered_within(solved: Array, reference: Array, lower: Array, upper: Array) -> Array:
+    """The solutions (P, K, N) within the limits (joints shifted by 2 pi multiples where that brings
+    them in), nearest ``reference`` first; NaN rows after the last."""
     shifted = _shift_into(solved, reference, lower, upper)
     inside = np.all((shifted >= lower) & (shifted <= upper), axis=2)
     dist = np.where(inside, np.sum((shifted - reference) ** 2, axis=2), np.inf)
-    best = np.argmin(dist, axis=1)
-    rows = np.arange(solved.shape[0])
-    return shifted[rows, best], np.isfinite(dist[rows, best])
+    order = np.argsort(dist, axis=1, kind="stable")
+    out: Array = np.take_along_axis(shifted, order[:, :, None], axis=1)
+    out[~np.isfinite(np.take_along_axis(dist, order, axis=1))] = np.nan
+    return out
 
 
 def _shift_into(q: Array, reference: Array, lower: Array, upper: Array) -> Array:
@@ -173,23 +183,23 @@ class _Turn:
         return out
 
 
-def _solve_cos_sin(a: Array, b: Array, d: Array) -> tuple[Array, Array]:
-    """Both q with a cos q + b sin q = d (NaN where |d| > hypot(a, b))."""
+def _solve_cos_sin(a: Array, b: Array, d: Array, slack: float = 0.0) -> tuple[Array, Array]:
+    """Both q with a cos q + b sin q = d (NaN where |d| > hypot(a, b) (1 + slack))."""
     r = np.hypot(a, b)
     phi = np.arctan2(b, a)
     with np.errstate(invalid="ignore", divide="ignore"):
-        delta = np.arccos(np.where(np.abs(d) <= r * (1 + 1e-12), np.clip(d / r, -1.0, 1.0), np.nan))
+        delta = np.arccos(np.where(np.abs(d) <= r * (1 + 1e-12 + slack), np.clip(d / r, -1.0, 1.0), np.nan))
     return phi + delta, phi - delta
 
 
-def _angles_back(axis: Array, v: Array, direction: Array, d: float) -> tuple[Array, Array]:
+def _angles_back(axis: Array, v: Array, direction: Array, d: float, slack: float = 0.0) -> tuple[Array, Array]:
     """Both angles q for which v (3, P) turned about ``axis`` by -q has component d along
     ``direction`` (perpendicular to the axis)."""
     # (R(-q) v).e = cos q (v.e) - sin q ((axis x v).e) for e perpendicular to the axis.
-    return _solve_cos_sin(direction @ v, -(direction @ (se3.skew(axis) @ v)), np.full(v.shape[1], d))
+    return _solve_cos_sin(direction @ v, -(direction @ (se3.skew(axis) @ v)), np.full(v.shape[1], d), slack)
 
 
-def _elbow(s: Arm, w1: Array) -> tuple[Array, Array]:
+def _elbow(s: Arm, w1: Array, slack: float = 0.0) -> tuple[Array, Array]:
     """Both elbow angles giving the wrist centre its distance to the shoulder axis (subproblem 3)."""
     a3 = s.a[2]
     u = s.wrist - s.c[2]  # forearm, zero pose
@@ -200,7 +210,7 @@ def _elbow(s: Arm, w1: Array) -> tuple[Array, Array]:
     # |e_p + R(q3) u_p|^2 = |target_p|^2 with e_p.R(q3)u_p = cos q3 (e_p.u_p) + sin q3 (e_p.(a3 x u_p))
     d = 0.5 * (np.sum(target_p**2, axis=0) - e_p @ e_p - u_p @ u_p)
     n = w1.shape[1]
-    return _solve_cos_sin(np.full(n, e_p @ u_p), np.full(n, e_p @ np.cross(a3, u_p)), d)
+    return _solve_cos_sin(np.full(n, e_p @ u_p), np.full(n, e_p @ np.cross(a3, u_p)), d, slack)
 
 
 def _turn_between(axis: Array, u: Array, v: Array) -> tuple[Array, tuple[Array, Array]]:

@@ -104,8 +104,8 @@ class Compensated:
     closed-form start or the first shared start configuration); higher values are other start
     configurations, then nearest solved targets."""
     closed_form: bool = False
-    """Unseeded pose targets started from the nominal arm's closed-form solution nearest the middle
-    of the joint ranges (:func:`closed_form_starts`)."""
+    """Unseeded pose targets started from the closed-form solution nearest the middle of the joint
+    ranges, then from the other ones (:func:`closed_form_starts`)."""
 
 
 def to_base(model: CompensationModel, targets: Array, frame: str = "base") -> Array:
@@ -136,24 +136,42 @@ def _seeds(chain: SerialChain, seeds: Array | None, n: int) -> tuple[Array | Non
 
 def closed_form_starts(chain: SerialChain, tool: Array, targets: Array, lower: Array, upper: Array
                        ) -> Array | None:
-    """Start joints (P, N) for tool poses (P, 4, 4): of the closed-form solutions of ``chain`` with
-    ``tool`` (:mod:`calsvc.core.closedform`: an arm with a spherical wrist), the one within the
-    limits nearest the middle of the joint ranges (the first shared start); that middle where
-    none is. None for position targets or a chain of another structure."""
+    """Start joints (P, 8, N) for tool poses (P, 4, 4): the closed-form solutions of ``chain``
+    with ``tool`` (:mod:`calsvc.core.closedform`: an arm with a spherical wrist) within the
+    limits, the one nearest the middle of the joint ranges (the first shared start) first, NaN
+    rows after the last; where none is inside, first the nearest within :data:`START_MARGIN`,
+    clipped, else that middle. None for position targets or a chain of another structure."""
     structure = closedform.arm(chain, tool) if targets.ndim == 3 else None
     if structure is None:
         return None
     mid = ik.spread_seeds(lower, upper, 1)[0]
-    q, ok = closedform.nearest_within(closedform.solutions(structure, targets), mid, lower, upper)
-    result: Array = np.where(ok[:, None], q, mid)
-    return result
+    solved = closedform.solutions(structure, targets, slack=START_SLACK)
+    starts = closedform.ordered_within(solved, mid, lower, upper)
+    none = ~np.all(np.isfinite(starts[:, 0]), axis=1)
+    # Where none is inside, the ideal arm's solution may be just outside a limit while the real
+    # arm's is inside: taken within a margin and clipped, it is still the start nearest that one.
+    if none.any():
+        near, near_ok = closedform.nearest_within(solved[none], mid, lower - START_MARGIN, upper + START_MARGIN)
+        starts[none, 0] = np.where(near_ok[:, None], np.clip(near, lower, upper), mid)
+    return starts
 
 
-def _solve(kin: ik.Kinematics, chain: SerialChain, targets: Array, own: Array | None, shared: Array
-           ) -> ik.BatchIKResult:
+START_SLACK = 0.01
+"""How far beyond the ideal arm's reach (a fraction of it) a target still gets its stretched arm
+as the start (the real arm reaches a little further or less far)."""
+
+START_MARGIN = 0.05
+"""rad: how far outside a limit an ideal arm's solution may be and still give the start (a
+calibrated arm is within about a hundredth of a radian of its ideal one)."""
+
+
+def _solve(kin: ik.Kinematics, chain: SerialChain, targets: Array, own: Array | None, shared: Array,
+           near: bool = False) -> ik.BatchIKResult:
     if targets.ndim == 2:
-        return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, tol=1e-9)
-    return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, tol=1e-9, rot_tol=1e-9)
+        return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, own_is_near=near,
+                                   tol=1e-9)
+    return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, own_is_near=near,
+                               tol=1e-9, rot_tol=1e-9)
 
 
 def _position(t: Array) -> Array:
@@ -177,7 +195,7 @@ def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | No
         # The nominal arm's closed form is a few steps from the calibrated one's solution.
         own = closed = closed_form_starts(model.nominal, model.tool, t, model.calibrated.lower,
                                           model.calibrated.upper)
-    res = _solve(model.real_kinematics(), model.calibrated, t, own, shared)
+    res = _solve(model.real_kinematics(), model.calibrated, t, own, shared, near=closed is not None)
     q = model.commands_for(res.q)
     reached = model.real_tools(q)
     residual = np.linalg.norm(reached[:, :3, 3] - _position(t), axis=1)
@@ -204,7 +222,7 @@ def filtered_targets(
                                           model.nominal.upper)
     nominal_kin = ik.chain_kinematics(model.nominal, model.controller_tool)
     sent = d.copy()
-    first = _solve(nominal_kin, model.nominal, sent, own, shared)
+    first = _solve(nominal_kin, model.nominal, sent, own, shared, near=closed is not None)
     q, seed_index = first.q, first.seed_index
     active = np.arange(n)
     for _ in range(iterations):

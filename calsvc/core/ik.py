@@ -462,17 +462,21 @@ def solve_multistart(
     pairs: int = 20_000,
     neighbours: int = 4,
     per_round: int = 4,
+    own_is_near: bool = False,
     **options: float,
 ) -> BatchIKResult:
     """:func:`solve_batch` from each target's ``own`` seed (P, N) if given (else the first shared
-    seed); then, for the targets not yet converged, from the solutions of their ``neighbours``
+    seed; ``own`` (P, K, N): K starts per target in order of preference, NaN rows for none, the
+    first tried first, the others next, all at once); then, for the targets not yet converged,
+    from the solutions of their ``neighbours``
     nearest converged targets, then from the other shared ``seeds`` (S, N), then from the nearest
     converged targets once more. Several starts of one target run at once as (target, start) pairs
     (at most ``pairs`` rows per batch); per target the first converged answer is kept, else the one
     with the lowest error. "Nearest" compares positions, and for pose targets also orientations
     (:data:`NEAR_SCALE` metres per radian). A start near a solution (a neighbour's, the nearest
     sample target's) is given :data:`PATIENCE` iterations to halve its error, a shared start
-    :data:`FAR_PATIENCE`, a target's own seed :data:`OWN_PATIENCE`.
+    :data:`FAR_PATIENCE`, a target's own seed :data:`OWN_PATIENCE` (:data:`PATIENCE` with
+    ``own_is_near``: computed starts near a solution, not the user's choice of configuration).
 
     Without ``own`` and with more than ``2 * sample`` targets, a sample of them is solved first and
     every target starts from its nearest solved sample target's joints."""
@@ -494,8 +498,8 @@ def solve_multistart(
             # Report the start configuration the answer descends from: the sample's, or a shared one.
             origin = np.where(res.seed_index == 0, first.seed_index[near], res.seed_index - 1)
             return replace(res, seed_index=origin)
-    return _multistart(kinematics, t, shared, lower, upper, own, OWN_PATIENCE if own is not None else FAR_PATIENCE,
-                       settings, options)
+    patience = FAR_PATIENCE if own is None else PATIENCE if own_is_near else OWN_PATIENCE
+    return _multistart(kinematics, t, shared, lower, upper, own, patience, settings, options)
 
 
 CHUNK = 2048
@@ -519,7 +523,11 @@ def _multistart(kinematics: Kinematics, t: Array, shared: Array, lower: Array, u
     """:func:`solve_multistart` without the sampling, the first start given ``patience``."""
     _, pairs, neighbours, per_round = settings
     n_t = t.shape[0]
-    first_start = np.asarray(own, dtype=float) if own is not None else np.broadcast_to(shared[0], (n_t, shared.shape[1]))
+    own_arr = None if own is None else np.asarray(own, dtype=float)
+    alternatives = own_arr[:, 1:] if own_arr is not None and own_arr.ndim == 3 else None
+    if own_arr is not None and own_arr.ndim == 3:
+        own_arr = own_arr[:, 0]
+    first_start = own_arr if own_arr is not None else np.broadcast_to(shared[0], (n_t, shared.shape[1]))
     rest = shared if own is not None else shared[1:]
     offset = 1 if own is not None else 0  # seed_index of rest[k] is k + 1
     res = solve_batch(kinematics, t, first_start, lower, upper, **options, patience=patience)  # type: ignore[arg-type]
@@ -527,6 +535,17 @@ def _multistart(kinematics: Kinematics, t: Array, shared: Array, lower: Array, u
     todo = np.flatnonzero(~best.converged)
     near_options = {**options, "patience": PATIENCE}
     far_options = {**options, "patience": FAR_PATIENCE}
+    if alternatives is not None and todo.size:
+        # The target's other own starts (NaN rows: none), all at once as (target, start) pairs.
+        valid = np.all(np.isfinite(alternatives[todo]), axis=2)
+        owner, which = np.nonzero(valid)
+        if owner.size:
+            sub = solve_batch(kinematics, t[todo[owner]], alternatives[todo[owner], which], lower, upper,
+                              **options, patience=patience)  # type: ignore[arg-type]
+            rows = _first_of_each(sub, owner)
+            ids = todo[owner[rows]]
+            best = _merge(best, ids, sub, rows, len(rest) + offset + 2 + which[rows])
+            todo = np.flatnonzero(~best.converged)
     # From the solutions of the nearest solved targets (a few at once): neighbours share a
     # configuration, and a start that close converges in a few iterations.
     points = _points(t, NEAR_SCALE)
@@ -600,6 +619,14 @@ IRB120 poses)."""
 
 POOL = 2048
 """At most this many solved targets are searched for a target's nearest neighbours."""
+
+
+def _first_of_each(sub: BatchIKResult, owner: np.ndarray) -> np.ndarray:
+    """Rows of ``sub``, one per distinct ``owner`` (sorted): its first converged row, else its best."""
+    score = np.where(sub.converged, 0.0, 1.0 + sub.position_error + sub.rotation_error)
+    order = np.lexsort((np.arange(owner.size), score, owner))
+    first: np.ndarray = order[np.unique(owner[order], return_index=True)[1]]
+    return first
 
 
 def _first_converged(sub: BatchIKResult, count: int, group: int) -> tuple[np.ndarray, np.ndarray]:
