@@ -216,10 +216,10 @@ def _elbow(s: Arm, w1: Array, slack: float = 0.0) -> tuple[Array, Array]:
 def _turn_between(axis: Array, u: Array, v: Array) -> tuple[Array, tuple[Array, Array]]:
     """The angle (P,) turning u onto v (3, P) about ``axis`` (subproblem 1: their projections),
     with its cosine and sine."""
-    u_p = u - axis[:, None] * (axis @ u)
-    v_p = v - axis[:, None] * (axis @ v)
-    # (u_p x v_p).axis = v_p.(axis x u_p)
-    sin, cos = np.sum((se3.skew(axis) @ u_p) * v_p, axis=0), np.sum(u_p * v_p, axis=0)
+    # |u_p||v_p| sin = axis.(u x v), |u_p||v_p| cos = u.v - (axis.u)(axis.v)
+    (ux, uy, uz), (vx, vy, vz) = u, v
+    sin = axis[0] * (uy * vz - uz * vy) + axis[1] * (uz * vx - ux * vz) + axis[2] * (ux * vy - uy * vx)
+    cos = ux * vx + uy * vy + uz * vz - (axis @ u) * (axis @ v)
     norm = np.hypot(sin, cos)
     norm[norm == 0] = 1.0
     return np.arctan2(sin, cos), (cos / norm, sin / norm)
