@@ -97,11 +97,13 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
         raise InputError(f"{path}:1: missing column(s) {','.join(missing)}; need {','.join(required)}")
     body: list[list[str]] = []
     linenos: list[int] = []
+    width = len(head)
     for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
+        # (A row of the right width with a first field is not blank: the common case, checked first.)
+        if not (len(row) == width and row[0].strip()) and (not row or all(not c.strip() for c in row)):
             continue
-        if len(row) != len(head):
-            raise InputError(f"{path}:{lineno}: {len(row)} fields, the header has {len(head)}")
+        if len(row) != width:
+            raise InputError(f"{path}:{lineno}: {len(row)} fields, the header has {width}")
         body.append(row)
         linenos.append(lineno)
     if not body:
