@@ -113,3 +113,23 @@ def test_a_calibrated_arm_starts_from_its_ideal_arm_and_every_unseeded_pose_conv
     assert ok.mean() > 0.95
     near = np.abs(comp.q - start)[:, [0, 1, 2, 4]].max(axis=1) < 0.1
     assert near[ok].mean() >= 0.98
+
+
+def test_the_solution_near_a_seed_is_in_the_seeds_branch() -> None:
+    chain = robots.load("kr240_r2900")
+    structure = closedform.arm(chain, TOOL)
+    assert structure is not None
+    q_true = _inside(chain, 300, 5)
+    targets = ik.chain_kinematics(chain, TOOL)(q_true)[0]
+    seeds = q_true + np.random.default_rng(6).normal(0.0, 0.05, q_true.shape)
+    near = closedform.solution_near(structure, targets, seeds)
+    turns = np.abs(np.mod(near - q_true + np.pi, 2 * np.pi) - np.pi)
+    # Near a singularity two roots are both near the seed (an elbow at 0.017 and 0.051 rad for a
+    # seed at 0.081): the nearer is taken, not the one the pose came from.
+    assert (turns.max(axis=1) < 1e-6).mean() > 0.98
+    assert np.abs(np.mod(near - seeds + np.pi, 2 * np.pi) - np.pi).max() < 0.3
+    # And (chosen joint by joint) it is the one of the full set nearest the seed.
+    full = closedform.solutions(structure, targets)
+    dist = np.sum((np.mod(full - seeds[:, None] + np.pi, 2 * np.pi) - np.pi) ** 2, axis=2)
+    nearest = full[np.arange(300), np.argmin(np.where(np.isfinite(dist), dist, np.inf), axis=1)]
+    assert (np.abs(np.mod(nearest - near + np.pi, 2 * np.pi) - np.pi).max(axis=1) < 1e-9).mean() > 0.98

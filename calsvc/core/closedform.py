@@ -86,52 +86,110 @@ def solutions(structure: Arm, targets: Array, slack: float = 0.0) -> Array:
     Angles are in (-pi, pi]; the caller chooses among them and their 2 pi multiples. ``slack``:
     a target up to that fraction beyond the arm's reach (or inside its innermost reach) gets the
     stretched (folded) arm instead of NaN, the start to take for a real arm slightly unlike its
-    ideal one. Vectors are held component-major, (3, P)."""
-    s = structure
-    t = np.asarray(targets, dtype=float)
-    n = t.shape[0]
-    out = np.full((n, 8, 6), np.nan)
-    a, c = s.a, s.c[:, :, None]
-    # The wrist centre is fixed in the last link, so it sits at target @ tool0^-1 @ wrist.
-    w = (t @ (se3.inverse(s.tool0) @ np.append(s.wrist, 1.0)))[:, :3].T
-    # The wrist has to make (R1 R2 R3)^-1 R_target R_tool0^-1; only its action on a6 and on a
-    # direction x perpendicular to a6 is needed, so those two vectors are carried.
-    x = np.cross(a[5], a[4])
-    x /= np.linalg.norm(x)
-    m = t[:, :3, :3] @ s.tool0[:3, :3].T
-    m6, mx = (m @ a[5]).T, (m @ x).T
-    # Joint 1: turning back by q1 brings the wrist centre to its zero-pose height along axis 2
-    # (rotations about axes 2 and 3 keep that component).
-    v = w - c[0]
-    for i1, q1 in enumerate(_wrap(q) for q in _angles_back(a[0], v, a[1], (s.wrist - s.c[0]) @ a[1], slack)):
+    ideal one."""
+    p = _Problem(structure, np.asarray(targets, dtype=float), slack)
+    out = np.full((p.n, 8, 6), np.nan)
+    for i1, q1 in enumerate(p.shoulder()):
+        for i3, (q2, q3, t6, tx) in enumerate(p.arm(q1)):
+            for iw, (q4, q5, q6) in enumerate(p.wrist(t6, tx)):
+                out[:, i1 + 2 * i3 + 4 * iw] = np.stack([q1, q2, q3, q4, q5, q6], axis=1)
+    return out
+
+
+def solution_near(structure: Arm, targets: Array, reference: Array, slack: float = 0.0) -> Array:
+    """The solution (P, 6) in the branch nearest ``reference`` (P, 6) (a seed: joint by joint, the
+    shoulder, then the elbow, then the wrist root nearer it, modulo 2 pi), NaN where it has none:
+    a quarter of the work of :func:`solutions`."""
+    p = _Problem(structure, np.asarray(targets, dtype=float), slack)
+    ref = np.asarray(reference, dtype=float)
+    q1 = _nearer(*p.shoulder(), ref[:, 0])
+    (q2a, q3a, t6a, txa), (q2b, q3b, t6b, txb) = p.arm(q1)
+    pick = _nearer_mask(q3a, q3b, ref[:, 2])
+    q2, q3 = np.where(pick, q2a, q2b), np.where(pick, q3a, q3b)
+    t6, tx = np.where(pick, t6a, t6b), np.where(pick, txa, txb)
+    (q4a, q5a, q6a), (q4b, q5b, q6b) = p.wrist(t6, tx)
+    da = _turns(q4a - ref[:, 3]) ** 2 + _turns(q5a - ref[:, 4]) ** 2 + _turns(q6a - ref[:, 5]) ** 2
+    db = _turns(q4b - ref[:, 3]) ** 2 + _turns(q5b - ref[:, 4]) ** 2 + _turns(q6b - ref[:, 5]) ** 2
+    first = ~(db < da)  # ties and NaN in b: the first
+    return np.stack([q1, q2, q3, np.where(first, q4a, q4b), np.where(first, q5a, q5b), np.where(first, q6a, q6b)],
+                    axis=1)
+
+
+class _Problem:
+    """One batch of targets for the closed form: the wrist centres and the two vectors the wrist
+    must turn (the wrist has to make (R1 R2 R3)^-1 R_target R_tool0^-1; only its action on a6 and
+    on a direction x perpendicular to a6 is needed). Vectors are component-major, (3, P)."""
+
+    def __init__(self, s: Arm, t: Array, slack: float) -> None:
+        self.s, self.slack, self.n = s, slack, t.shape[0]
+        # The wrist centre is fixed in the last link, so it sits at target @ tool0^-1 @ wrist.
+        self.w = (t @ (se3.inverse(s.tool0) @ np.append(s.wrist, 1.0)))[:, :3].T
+        self.x = _unit(np.cross(s.a[5], s.a[4]))
+        m = t[:, :3, :3] @ s.tool0[:3, :3].T
+        self.m6, self.mx = (m @ s.a[5]).T, (m @ self.x).T
+
+    def shoulder(self) -> tuple[Array, Array]:
+        """Both q1: turning back by q1 brings the wrist centre to its zero-pose height along axis 2
+        (rotations about axes 2 and 3 keep that component)."""
+        s = self.s
+        q_a, q_b = _angles_back(s.a[0], self.w - s.c[0][:, None], s.a[1], (s.wrist - s.c[0]) @ s.a[1], self.slack)
+        return _wrap(q_a), _wrap(q_b)
+
+    def arm(self, q1: Array) -> list[tuple[Array, Array, Array, Array]]:
+        """For both elbow roots at this q1: (q2, q3, and the wrist's a6 and x targets)."""
+        s = self.s
+        a, c = s.a, s.c[:, :, None]
         back1 = _Turn(a[0], -q1)
-        w1 = c[0] + back1(v)
+        w1 = c[0] + back1(self.w - c[0])
+        out = []
         # Joint 3: the distance from axis 2 to the wrist centre, set by the elbow alone.
-        for i3, q3 in enumerate(_wrap(q) for q in _elbow(s, w1, slack)):
+        for q3 in (_wrap(q) for q in _elbow(s, w1, self.slack)):
             p3 = c[2] + _Turn(a[2], q3)(np.broadcast_to((s.wrist - s.c[2])[:, None], w1.shape))
             q2, (cos2, sin2) = _turn_between(a[1], p3 - c[1], w1 - c[1])
-            back = (back1, _Turn(a[1], cos_sin=(cos2, -sin2)), _Turn(a[2], -q3))
-            t6, tx = m6, mx
-            for turn in back:
+            t6, tx = self.m6, self.mx
+            for turn in (back1, _Turn(a[1], cos_sin=(cos2, -sin2)), _Turn(a[2], -q3)):
                 t6, tx = turn(t6), turn(tx)
-            for iw, (q4, q5, q6) in enumerate(_wrist(a[3], a[4], a[5], x, t6, tx)):
-                out[:, i1 + 2 * i3 + 4 * iw] = np.stack([q1, q2, q3, q4, q5, q6], axis=1)
+            out.append((q2, q3, t6, tx))
+        return out
+
+    def wrist(self, t6: Array, tx: Array) -> list[tuple[Array, Array, Array]]:
+        return _wrist(self.s.a[3], self.s.a[4], self.s.a[5], self.x, t6, tx)
+
+
+def _turns(d: Array) -> Array:
+    """Angle differences folded into [-pi, pi)."""
+    out: Array = np.mod(d + np.pi, 2 * np.pi) - np.pi
+    return out
+
+
+def _nearer_mask(a: Array, b: Array, ref: Array) -> np.ndarray:
+    """Where a (not NaN) is at least as near ref as b (modulo 2 pi), or b is NaN."""
+    da, db = np.abs(_turns(a - ref)), np.abs(_turns(b - ref))
+    mask: np.ndarray = ~(db < da)
+    return mask
+
+
+def _nearer(a: Array, b: Array, ref: Array) -> Array:
+    out: Array = np.where(_nearer_mask(a, b, ref), a, b)
     return out
 
 
 def nearest_within(solved: Array, reference: Array, lower: Array, upper: Array) -> tuple[Array, np.ndarray]:
     """Per target the solution (with joints shifted by 2 pi multiples) within the limits that is
-    nearest ``reference`` (N,) in joint space, and whether there was one (P,)."""
+    nearest ``reference`` ((N,), or (P, N): one per target) in joint space, and whether there was
+    one (P,)."""
     ordered = ordered_within(solved, reference, lower, upper)
     return ordered[:, 0], np.all(np.isfinite(ordered[:, 0]), axis=1)
 
 
 def ordered_within(solved: Array, reference: Array, lower: Array, upper: Array) -> Array:
     """The solutions (P, K, N) within the limits (joints shifted by 2 pi multiples where that brings
-    them in), nearest ``reference`` first; NaN rows after the last."""
-    shifted = _shift_into(solved, reference, lower, upper)
+    them in), nearest ``reference`` ((N,) or (P, N)) first; NaN rows after the last."""
+    ref = np.asarray(reference, dtype=float)
+    ref = ref[:, None, :] if ref.ndim == 2 else ref
+    shifted = _shift_into(solved, ref, lower, upper)
     inside = np.all((shifted >= lower) & (shifted <= upper), axis=2)
-    dist = np.where(inside, np.sum((shifted - reference) ** 2, axis=2), np.inf)
+    dist = np.where(inside, np.sum((shifted - ref) ** 2, axis=2), np.inf)
     order = np.argsort(dist, axis=1, kind="stable")
     out: Array = np.take_along_axis(shifted, order[:, :, None], axis=1)
     out[~np.isfinite(np.take_along_axis(dist, order, axis=1))] = np.nan
@@ -145,7 +203,7 @@ def _shift_into(q: Array, reference: Array, lower: Array, upper: Array) -> Array
     wide = np.flatnonzero((lower < -np.pi) | (upper > np.pi))
     if wide.size == 0:
         return out
-    lo, hi, ref = lower[wide], upper[wide], reference[wide]
+    lo, hi, ref = lower[wide], upper[wide], reference[..., wide]
     near = q[..., wide] + 2 * np.pi * np.round((ref - q[..., wide]) / (2 * np.pi))
     for step in (-1.0, 1.0):  # the nearest may be just outside while a neighbour turn is inside
         other = near + step * 2 * np.pi

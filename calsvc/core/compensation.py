@@ -144,21 +144,25 @@ def closed_form_starts(chain: SerialChain, tool: Array, targets: Array, lower: A
     structure = closedform.arm(chain, tool) if targets.ndim == 3 else None
     if structure is None:
         return None
-    mid = ik.spread_seeds(lower, upper, 1)[0]
+    ref = ik.spread_seeds(lower, upper, 1)[0]
     solved = closedform.solutions(structure, targets, slack=START_SLACK)
-    starts = closedform.ordered_within(solved, mid, lower, upper)
+    starts = closedform.ordered_within(solved, ref, lower, upper)
     none = ~np.all(np.isfinite(starts[:, 0]), axis=1)
     # Where none is inside, the ideal arm's solution may be just outside a limit while the real
     # arm's is inside: taken within a margin and clipped, it is still the start nearest that one.
     if none.any():
-        near, near_ok = closedform.nearest_within(solved[none], mid, lower - START_MARGIN, upper + START_MARGIN)
-        starts[none, 0] = np.where(near_ok[:, None], np.clip(near, lower, upper), mid)
+        near, near_ok = closedform.nearest_within(solved[none], ref, lower - START_MARGIN, upper + START_MARGIN)
+        starts[none, 0] = np.where(near_ok[:, None], np.clip(near, lower, upper), ref)
     return starts
 
 
 START_SLACK = 0.01
 """How far beyond the ideal arm's reach (a fraction of it) a target still gets its stretched arm
 as the start (the real arm reaches a little further or less far)."""
+
+SEED_RADIUS = 0.5
+"""rad: a seeded pose target starts from the closed-form solution nearest its seed when that is
+this close to the seed on every joint (the seed's configuration), else from the seed."""
 
 START_MARGIN = 0.05
 """rad: how far outside a limit an ideal arm's solution may be and still give the start (a
@@ -190,11 +194,13 @@ def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | No
     t = np.asarray(targets, dtype=float)
     n = t.shape[0]
     own, shared = _seeds(model.calibrated, seeds, n)
-    closed = None
+    # The nominal arm's closed form is a few steps from the calibrated one's solution.
+    lower, upper = model.calibrated.lower, model.calibrated.upper
+    closed: Array | None = None
     if own is None:
-        # The nominal arm's closed form is a few steps from the calibrated one's solution.
-        own = closed = closed_form_starts(model.nominal, model.tool, t, model.calibrated.lower,
-                                          model.calibrated.upper)
+        own = closed = closed_form_starts(model.nominal, model.tool, t, lower, upper)
+    else:
+        own = seed_starts(model.nominal, model.tool, t, own, lower, upper)
     res = _solve(model.real_kinematics(), model.calibrated, t, own, shared, near=closed is not None)
     q = model.commands_for(res.q)
     reached = model.real_tools(q)
@@ -202,6 +208,20 @@ def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | No
     # The command for a deflecting joint differs from the IK solution: it too must be in range.
     ok = res.converged & model.calibrated.within_limits(q)
     return Compensated(q, t, residual, ok, res.seed_index, closed is not None)
+
+
+def seed_starts(chain: SerialChain, tool: Array, targets: Array, seeds: Array, lower: Array, upper: Array) -> Array:
+    """Per target (P, N): the closed-form solution of ``chain`` with ``tool`` in the seed's branch
+    where it is the seed's configuration (within :data:`SEED_RADIUS` of it on every joint, inside
+    the limits), else the seed; the seeds for position targets or a chain of another structure."""
+    structure = closedform.arm(chain, tool) if targets.ndim == 3 else None
+    if structure is None:
+        return seeds
+    near = closedform.solution_near(structure, targets, seeds, slack=START_SLACK)
+    start, inside = closedform.nearest_within(near[:, None, :], seeds, lower, upper)
+    close = inside & np.all(np.abs(start - seeds) < SEED_RADIUS, axis=1)
+    result: Array = np.where(close[:, None], start, seeds)
+    return result
 
 
 def filtered_targets(
@@ -216,10 +236,12 @@ def filtered_targets(
     d = np.asarray(desired, dtype=float)
     n = d.shape[0]
     own, shared = _seeds(model.nominal, seeds, n)
-    closed = None
+    closed: Array | None = None
     if own is None:
         own = closed = closed_form_starts(model.nominal, model.controller_tool, d, model.nominal.lower,
                                           model.nominal.upper)
+    else:
+        own = seed_starts(model.nominal, model.controller_tool, d, own, model.nominal.lower, model.nominal.upper)
     nominal_kin = ik.chain_kinematics(model.nominal, model.controller_tool)
     sent = d.copy()
     first = _solve(nominal_kin, model.nominal, sent, own, shared, near=closed is not None)
