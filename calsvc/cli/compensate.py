@@ -37,8 +37,9 @@ Targets CSV, one target per row:
   id              optional target name, copied to the output
   q1..qN          optional joint seed per target (or columns named by the robot's joint names):
                   the configuration to stay in, radians (prismatic: metres), or --units deg.
-                  Without seeds the solver picks a configuration (from the middle of the joint
-                  ranges first) and says so.
+                  Without seeds the solver picks a configuration and says so: for poses on an
+                  arm with a spherical wrist the closed-form one nearest the middle of the
+                  joint ranges, else starting from that middle.
 Output CSV: id,q1..qN,x,y,z[,qx,qy,qz,qw],residual,converged (metres, radians).
 The predicted accuracy printed is the identified model's own error on its validation poses
 (report.json), not just the IK residual.
