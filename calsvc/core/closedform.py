@@ -59,10 +59,11 @@ def arm(chain: SerialChain, tool: Array | None = None) -> Arm | None:
     a = np.array([frames[0, j, :3, :3] @ joint.axis for j, joint in enumerate(chain.joints)])
     a /= np.linalg.norm(a, axis=1, keepdims=True)
     c = frames[0, :, :3, 3].copy()
-    wrist = _closest_point(c[3:], a[3:])
-    concurrent = all(np.linalg.norm(np.cross(wrist - c[j], a[j])) < WRIST_TOLERANCE for j in (3, 4, 5))
-    if not (concurrent and abs(a[0] @ a[1]) < ANGLE_TOLERANCE and np.linalg.norm(np.cross(a[1], a[2])) < ANGLE_TOLERANCE
+    if not (abs(a[0] @ a[1]) < ANGLE_TOLERANCE and np.linalg.norm(np.cross(a[1], a[2])) < ANGLE_TOLERANCE
             and abs(a[3] @ a[4]) < ANGLE_TOLERANCE and abs(a[4] @ a[5]) < ANGLE_TOLERANCE):
+        return None
+    wrist = _closest_point(c[3:], a[3:])  # well posed: axes 4 and 5 are perpendicular
+    if not all(np.linalg.norm(np.cross(wrist - c[j], a[j])) < WRIST_TOLERANCE for j in (3, 4, 5)):
         return None
     # Snap: shoulder perpendicular to the base axis, elbow parallel to the shoulder, wrist axes
     # through one point, the middle one perpendicular to its neighbours.
