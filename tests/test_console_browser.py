@@ -51,10 +51,29 @@ def wait(driver: Any, condition: Any, timeout: float = RUN, what: str = "") -> A
                          ignored_exceptions=[StaleElementReferenceException]).until(condition, what)
 
 
+def live_read(read: Any) -> Any:
+    """``read()``, again if the element it found was redrawn before it was read (a live update between
+    find_element and .text: StaleElementReferenceException, seen under load)."""
+    from selenium.common.exceptions import StaleElementReferenceException
+
+    for _ in range(50):
+        try:
+            return read()
+        except StaleElementReferenceException:
+            time.sleep(0.02)
+    return read()
+
+
 def text_of(driver: Any, element_id: str) -> str:
     from selenium.webdriver.common.by import By
 
-    return str(driver.find_element(By.ID, element_id).text)
+    return str(live_read(lambda: driver.find_element(By.ID, element_id).text))
+
+
+def attribute_of(driver: Any, element_id: str, name: str) -> str:
+    from selenium.webdriver.common.by import By
+
+    return str(live_read(lambda: driver.find_element(By.ID, element_id).get_attribute(name)))
 
 
 def foreign_requests(driver: Any, origin: str) -> list[str]:
@@ -96,7 +115,7 @@ def test_operator_runs_a_campaign_sees_it_live_and_the_estop_stops_the_robot(liv
          what="the short campaign to finish")
     # 12 calibration + 6 validation poses, then 4 verification targets moved to twice (nominal, compensated)
     assert text_of(driver, "progress-text") == "26/26"
-    assert int(driver.find_element(By.ID, "chart").get_attribute("data-points")) >= 8
+    assert int(attribute_of(driver, "chart", "data-points")) >= 8
     assert "validation" in text_of(driver, "errors") and "after" in text_of(driver, "errors")
     seen += foreign_requests(driver, live.url)
     driver.find_element(By.LINK_TEXT, "Results and report →").click()
@@ -127,7 +146,7 @@ def test_operator_runs_a_campaign_sees_it_live_and_the_estop_stops_the_robot(liv
     driver.find_element(By.ID, "start").click()
     wait(driver, lambda d: "/campaigns/motta-" in d.current_url, what="the live page")
     cid = driver.current_url.rsplit("/", 1)[1]
-    done = lambda d: int(d.find_element(By.ID, "progress-text").get_attribute("data-done") or 0)  # noqa: E731
+    done = lambda d: int(attribute_of(d, "progress-text", "data-done") or 0)  # noqa: E731
     wait(driver, lambda d: done(d) >= 2, what="a first pose")
     first = done(driver)
     wait(driver, lambda d: done(d) >= first + 3, what="progress to advance without a reload")
@@ -148,7 +167,7 @@ def test_operator_runs_a_campaign_sees_it_live_and_the_estop_stops_the_robot(liv
     seen += foreign_requests(driver, live.url)
     assert seen == [], f"requests outside the console's origin: {seen}"
     # Leave the cell idle for the other test.
-    driver.find_element(By.ID, "abort").click()
+    live_read(lambda: driver.find_element(By.ID, "abort").click())
     driver.switch_to.alert.accept()
     wait(driver, lambda d: d.find_element(By.ID, "status").get_attribute("data-status") == "aborted", timeout=40,
          what="aborted")
@@ -233,4 +252,4 @@ def test_a_protective_stop_shows_as_a_device_fault(tmp_path: Path, driver: Any) 
                       what="the fault list")
         assert any("protective stop" in f for f in faults), faults
         assert "protective stop" in text_of(driver, "reason")
-        assert int(driver.find_element(By.ID, "progress-text").get_attribute("data-done")) == 3
+        assert int(attribute_of(driver, "progress-text", "data-done")) == 3
