@@ -2,7 +2,7 @@
 
 Each compliant joint j deflects under the gravity torque it carries: the joint output is
 ``q_j + c_j tau_j(q)`` where ``c_j`` (rad per N m) is the joint's compliance and ``tau_j`` the
-gravity torque from pinocchio (link inertias from the URDF plus a payload at the tip). The
+gravity torque (:mod:`calsvc.core.gravity`: link inertials from the URDF plus a payload at the tip). The
 compliant model is :class:`CompliantErrorModel`, the geometric :class:`ErrorModel` with one
 more parameter ``<joint>.c`` per compliant joint: it evaluates the geometric model at the
 deflected joint values, and since a joint's ``q0`` column is the derivative with respect to
@@ -17,69 +17,22 @@ order.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
-import pinocchio as pin
 
 from calsvc.core.chain import SerialChain
 from calsvc.core.errormodel import ErrorModel
+from calsvc.core.gravity import GravityTorques
 from calsvc.core.identify import CalibrationResult, IdentifyOptions, calibrate
 from calsvc.core.observations import Observations
 from calsvc.core.se3 import Array
-from calsvc.core.urdf import chain_to_urdf
 
 COMPLIANCE_UNIT = "rad/(N m)"
 
-
-class GravityTorques:
-    """Gravity torques (N m) on a chain's joints: pinocchio's generalized gravity of a URDF + payload.
-
-    ``urdf`` gives the link inertias (default: the chain's own plain URDF, 1 kg per link at its
-    frame, as :func:`calsvc.core.urdf.chain_to_urdf` writes it); ``payload`` kg is added as a
-    sphere at ``payload_com`` in the tip frame. ``gravity`` is in the robot base frame.
-    """
-
-    def __init__(
-        self,
-        chain: SerialChain,
-        urdf: str | None = None,
-        payload: float = 0.0,
-        payload_com: Sequence[float] = (0.0, 0.0, 0.0),
-        payload_radius: float = 0.05,
-        gravity: Sequence[float] = (0.0, 0.0, -9.81),
-    ) -> None:
-        self.model = pin.buildModelFromXML(urdf if urdf is not None else chain_to_urdf(chain))
-        self.model.gravity.linear = np.asarray(gravity, dtype=float)
-        if payload > 0:
-            if not self.model.existFrame(chain.tip_frame):
-                raise ValueError(f"the URDF has no frame {chain.tip_frame!r} to hang the payload from")
-            frame = self.model.frames[self.model.getFrameId(chain.tip_frame)]
-            placement = frame.placement * pin.SE3(np.eye(3), np.asarray(payload_com, dtype=float))
-            self.model.appendBodyToJoint(frame.parentJoint, pin.Inertia.FromSphere(payload, payload_radius), placement)
-        self.data = self.model.createData()
-        self.index: list[int] = []
-        for joint in chain.joints:
-            if not self.model.existJointName(joint.name):
-                raise ValueError(f"the URDF has no joint {joint.name!r}")
-            jid = self.model.getJointId(joint.name)
-            if self.model.joints[jid].nq != 1:
-                raise ValueError(f"joint {joint.name!r} is not a 1-dof joint in the URDF")
-            self.index.append(self.model.joints[jid].idx_q)
-        self.neutral = pin.neutral(self.model)
-
-    def __call__(self, q: Array) -> Array:
-        """Torques (P, N) for joint values (P, N) in chain order."""
-        q = np.atleast_2d(np.asarray(q, dtype=float))
-        out = np.empty_like(q)
-        full = self.neutral.copy()
-        for i, row in enumerate(q):
-            full[self.index] = row
-            tau = pin.computeGeneralizedGravity(self.model, self.data, full)
-            out[i] = tau[self.index]
-        return out
+__all__ = ["COMPLIANCE_UNIT", "CompliantErrorModel", "GravityTorques", "calibrate_compliant", "deflection_function"]
 
 
 @dataclass

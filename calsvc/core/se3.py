@@ -6,6 +6,8 @@ All functions accept stacks (..., 4, 4) / (..., 6) where it makes sense.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -88,11 +90,8 @@ def log3(r: Array) -> Array:
 def exp6(xi: Array) -> Array:
     """Homogeneous transforms from twists (..., 6) ordered (v, w)."""
     xi = np.asarray(xi, dtype=float)
-    if xi.shape == (6,):  # the common single-twist case, in C++
-        import pinocchio as pin
-
-        single: Array = np.asarray(pin.exp6(pin.Motion(xi)).homogeneous, dtype=float)
-        return single
+    if xi.shape == (6,):  # the common single-twist case: scalar arithmetic, no stacked products
+        return _exp6_single(xi)
     v = xi[..., :3]
     w = xi[..., 3:]
     theta = np.linalg.norm(w, axis=-1)[..., None, None]
@@ -128,12 +127,76 @@ def log6(t: Array) -> Array:
     return result
 
 
-def right_jacobian_se3(xi: Array) -> Array:
-    """Jr(xi) with exp(xi + d) ~= exp(xi) exp(Jr(xi) d), for a single twist (6,)."""
-    import pinocchio as pin
+def _coefficients(t2: float) -> tuple[float, float, float, float, float]:
+    """sin(t)/t, (1 - cos t)/t^2, (t - sin t)/t^3, (t^2/2 + cos t - 1)/t^4, (t - sin t - t^3/6)/t^5 of
+    t = sqrt(t2): Taylor series below t = 0.1 (where the closed forms cancel), else closed forms."""
+    if t2 < 1e-2:
+        return (1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0)),
+                0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0)),
+                1.0 / 6.0 - t2 / 120.0 * (1.0 - t2 / 42.0 * (1.0 - t2 / 72.0)),
+                1.0 / 24.0 - t2 / 720.0 * (1.0 - t2 / 56.0 * (1.0 - t2 / 90.0)),
+                -1.0 / 120.0 + t2 / 5040.0 * (1.0 - t2 / 72.0 * (1.0 - t2 / 110.0)))
+    t = math.sqrt(t2)
+    s, c = math.sin(t), math.cos(t)
+    t4 = t2 * t2
+    return s / t, (1.0 - c) / t2, (t - s) / (t2 * t), (t2 / 2.0 + c - 1.0) / t4, (t - s - t2 * t / 6.0) / (t4 * t)
 
-    jac: Array = np.asarray(pin.Jexp6(pin.Motion(np.asarray(xi, dtype=float))), dtype=float)
-    return jac
+
+def _exp6_single(xi: Array) -> Array:
+    """exp6 of one twist (v, w): R = I + a K + b K^2, translation (I + b K + c K^2) v."""
+    vx, vy, vz, wx, wy, wz = xi.tolist()
+    t2 = wx * wx + wy * wy + wz * wz
+    a, b, c, _, _ = _coefficients(t2)
+    # K^2 = w w^T - t2 I
+    xx, yy, zz, xy, xz, yz = wx * wx - t2, wy * wy - t2, wz * wz - t2, wx * wy, wx * wz, wy * wz
+    kv = (wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx)
+    wv = wx * vx + wy * vy + wz * vz
+    kkv = (wx * wv - t2 * vx, wy * wv - t2 * vy, wz * wv - t2 * vz)
+    out: Array = np.array([
+        [1.0 + b * xx, b * xy - a * wz, b * xz + a * wy, vx + b * kv[0] + c * kkv[0]],
+        [b * xy + a * wz, 1.0 + b * yy, b * yz - a * wx, vy + b * kv[1] + c * kkv[1]],
+        [b * xz - a * wy, b * yz + a * wx, 1.0 + b * zz, vz + b * kv[2] + c * kkv[2]],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+    return out
+
+
+def right_jacobian_se3(xi: Array) -> Array:
+    """Jr(xi) with exp(xi + d) ~= exp(xi) exp(Jr(xi) d), for a single twist (6,) ordered (v, w).
+
+    Jr(xi) = Jl(-xi) = [[Jl3(w'), Q(v', w')], [0, Jl3(w')]] at (v', w') = -xi, with
+    Jl3 = I + b K + c K^2 and Q Barfoot's (State Estimation for Robotics, eq. 7.86), its products
+    of skew matrices reduced by [a]x[b]x = b a^T - (a.b) I to
+    Q = [v/2 + d2 (2 (w.v) w - |w|^2 v) - c (w.v) w]x + c (v w^T + w v^T) - e (w.v) w w^T
+        + (w.v) (e |w|^2 - 2 c) I,   e = d2 + 3 d3
+    (scalar arithmetic: a few microseconds). Checked against the series sum_k (-ad xi)^k / (k+1)!
+    and pinocchio's ``Jexp6`` in the tests.
+    """
+    vx, vy, vz, wx, wy, wz = (-np.asarray(xi, dtype=float)).tolist()
+    t2 = wx * wx + wy * wy + wz * wz
+    _, b, c, d2, d3 = _coefficients(t2)
+    wv = wx * vx + wy * vy + wz * vz
+    e = d2 + 3.0 * d3
+    f = 2.0 * d2 * wv - c * wv
+    sx, sy, sz = 0.5 * vx + f * wx - d2 * t2 * vx, 0.5 * vy + f * wy - d2 * t2 * vy, 0.5 * vz + f * wz - d2 * t2 * vz
+    g, h = e * wv, wv * (e * t2 - 2.0 * c)
+    qxx, qyy, qzz = (2.0 * c * vx * wx - g * wx * wx + h, 2.0 * c * vy * wy - g * wy * wy + h,
+                     2.0 * c * vz * wz - g * wz * wz + h)
+    sxy, sxz, syz = (c * (vx * wy + wx * vy) - g * wx * wy, c * (vx * wz + wx * vz) - g * wx * wz,
+                     c * (vy * wz + wy * vz) - g * wy * wz)
+    xx, yy, zz, xy, xz, yz = wx * wx - t2, wy * wy - t2, wz * wz - t2, wx * wy, wx * wz, wy * wz
+    j00, j01, j02 = 1.0 + c * xx, c * xy - b * wz, c * xz + b * wy
+    j10, j11, j12 = c * xy + b * wz, 1.0 + c * yy, c * yz - b * wx
+    j20, j21, j22 = c * xz - b * wy, c * yz + b * wx, 1.0 + c * zz
+    out: Array = np.array([
+        [j00, j01, j02, qxx, sxy - sz, sxz + sy],
+        [j10, j11, j12, sxy + sz, qyy, syz - sx],
+        [j20, j21, j22, sxz - sy, syz + sx, qzz],
+        [0.0, 0.0, 0.0, j00, j01, j02],
+        [0.0, 0.0, 0.0, j10, j11, j12],
+        [0.0, 0.0, 0.0, j20, j21, j22],
+    ])
+    return out
 
 
 def right_jacobian_inv_so3(w: Array) -> Array:

@@ -21,7 +21,7 @@ that deflects under gravity or carries a reducer's cyclic error cannot be writte
     }
 
 Commanded joints q give joint outputs ``q + c tau(q) + sum_k a<k>c cos(kq) + a<k>s sin(kq)``
-(``tau``: pinocchio's gravity torques of ``gravity.urdf``, a file beside model.json, plus the
+(``tau``: the static gravity torques (:mod:`calsvc.core.gravity`) of ``gravity.urdf``, a file beside model.json, plus the
 payload, gravity in the robot base frame) and marker poses
 ``base_in_measurement @ fk(joint outputs) @ tip_origin @ marker``, where ``fk`` chains each joint's
 origin and its motion about/along its axis.
