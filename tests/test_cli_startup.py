@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -82,3 +84,38 @@ def test_design_criteria_repeat_the_core() -> None:
     from calsvc.core.design import CRITERIA as CORE
 
     assert CRITERIA == CORE
+
+
+IDENTIFY_PROBE = """
+import sys
+from calsvc.cli.main import main
+code = main({argv!r})
+from threadpoolctl import threadpool_info
+blas = [p["num_threads"] for p in threadpool_info() if p["internal_api"] == "openblas"]
+print("IMPORTED:" + ",".join(m for m in {heavy!r} if m in sys.modules))
+print("BLAS:" + ",".join(str(n) for n in blas), "CODE:" + str(code))
+"""
+
+
+@pytest.mark.parametrize("json_flag", [["--json"], []])
+def test_identify_imports_no_pinocchio_yaml_or_scipy_and_starts_blas_single_threaded(
+        tmp_path: Path, json_flag: list[str]) -> None:
+    from calsvc import robots
+    from calsvc.io.observations import write_csv
+    from tests.simdata import Truth
+
+    write_csv(tmp_path / "cal.csv", Truth(robots.load("irb2000"), seed=3).observe(30, sigma=20e-6))
+    argv = ["identify", "--robot", "irb2000", "--observations", str(tmp_path / "cal.csv"), "--sigma", "2e-5",
+            "--out", str(tmp_path / "out"), *json_flag]
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    proc = subprocess.run([sys.executable, "-c", IDENTIFY_PROBE.format(argv=argv, heavy=(*HEAVY, "yaml"))],
+                          capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    imported = next(x for x in lines if x.startswith("IMPORTED:")).removeprefix("IMPORTED:").split(",")
+    # The compliance levels' gravity torques come from calsvc.core.gravity, the bundled table from the
+    # flat reader; only the terminal table needs rich.
+    assert [m for m in imported if m] == ([] if json_flag else ["rich"])
+    blas = next(x for x in lines if x.startswith("BLAS:"))
+    assert blas.split() == ["BLAS:1", "CODE:0"]
+    assert (tmp_path / "out" / "model.json").exists()

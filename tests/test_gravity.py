@@ -1,5 +1,5 @@
-"""Gravity torques from the URDF inertials (calsvc.core.gravity) against pinocchio's generalized gravity,
-and the scalar SE(3) exponential and right Jacobian against pinocchio and the ad-series."""
+"""Gravity torques from the URDF inertials (calsvc.core.gravity) against pinocchio's generalized gravity; the
+start-up-free helpers of the identify path (scalar exp6 / SE(3) right Jacobian, median) against their references."""
 
 from __future__ import annotations
 
@@ -151,3 +151,12 @@ def test_single_twist_exp6_and_right_jacobian(scale: float) -> None:
         np.testing.assert_allclose(jr, ad_series_right_jacobian(xi), rtol=0, atol=1e-12)
         if scale == 0.0 or scale >= 0.3:  # pinocchio's Jexp6 loses up to 1e-5 near |w| = 1e-3
             np.testing.assert_allclose(jr, pin.Jexp6(pin.Motion(xi)), rtol=0, atol=1e-11)
+
+
+def test_median_is_numpys_bit_for_bit() -> None:
+    from calsvc.core.stats import median
+
+    for n in range(1, 30):
+        v = RNG.normal(size=n) * 10.0 ** RNG.integers(-6, 6)
+        assert median(v) == float(np.median(v))
+    assert np.isnan(median(np.array([1.0, np.nan, 2.0]))) and np.isnan(median(np.array([])))

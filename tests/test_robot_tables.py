@@ -38,3 +38,30 @@ def test_a_user_table_is_still_validated(tmp_path: Path) -> None:
     with pytest.raises(TableError, match=r"arm.yaml: field links.0.velocity"):
         load_table(path)
     assert robots.RobotTable.__name__ == "RobotTable"
+
+
+@pytest.mark.parametrize("name", robots.available())
+def test_the_flat_reader_reads_every_bundled_table_as_pyyaml_does(name: str) -> None:
+    import yaml
+
+    from calsvc.robots.tables import read_flat_yaml
+
+    text = (Path(robots.__file__).parent / f"{name}.yaml").read_text()
+    flat = read_flat_yaml(text)
+    assert flat is not None  # the bundled files keep to the subset: no PyYAML on the fast path
+    assert repr(flat) == repr(yaml.safe_load(text))  # the same values and types (int vs float)
+
+
+@pytest.mark.parametrize("text", ["a: yes\n", "a: 'x'\n", "a:\n  b: 1\n", "a: 1e3\n", "a:\n", "a: ~\n",
+                                  "a: {b: 1, b: 2}\n", "a: 1\na: 2\n", "a: b: c\n", "- 1\n", "---\na: 1\n",
+                                  "a: &x 1\n", "a: [1, 2\n"])
+def test_the_flat_reader_refuses_what_it_does_not_read_exactly(text: str) -> None:
+    from calsvc.robots.tables import read_flat_yaml
+
+    assert read_flat_yaml(text) is None
+
+
+def test_a_bundled_robot_loads_without_importing_yaml() -> None:
+    code = "import sys; from calsvc import robots; robots.load('panda'); print('yaml' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -153,7 +153,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
+SINGLE_BLAS_COMMANDS = frozenset({"identify", "sphere-fit"})
+"""Commands whose numerics run with one BLAS thread anyway (:func:`calsvc.core.threads.single_blas_thread`):
+OpenBLAS is told so before numpy loads it, which spares it starting a thread pool (about 0.05 s
+of the command's start-up on this 2-core machine). A user's own ``OPENBLAS_NUM_THREADS`` wins."""
+
+
+def _one_blas_thread(argv: Sequence[str] | None) -> None:
+    import os
+
+    if _chosen(sys.argv[1:] if argv is None else argv) in SINGLE_BLAS_COMMANDS and "numpy" not in sys.modules:
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def _main(argv: Sequence[str] | None) -> int:
+    _one_blas_thread(argv)
     from calsvc.io.observations import InputError
 
     parser = build_parser(argv)

@@ -37,7 +37,7 @@ from calsvc.core.identifiability import Identifiability, analyse
 from calsvc.core.observations import Observations
 from calsvc.core.priors import DEFAULT_GROUPS, Priors
 from calsvc.core.se3 import Array
-from calsvc.core.stats import ErrorStats, error_stats, position_errors, robust_sigma
+from calsvc.core.stats import ErrorStats, error_stats, median, position_errors, robust_sigma
 from calsvc.core.threads import single_blas_thread
 
 
@@ -263,7 +263,7 @@ class _Problem:
         self.joints = any(not model.names[i].startswith(("base.", "marker.")) for i in active)
         sigma = obs.sigma if obs.sigma is not None else np.full(obs.rows, options.default_sigma)
         sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, options.default_sigma)
-        self.stated_sigma = float(np.median(sigma)) if sigma.size else options.default_sigma
+        self.stated_sigma = median(sigma) if sigma.size else options.default_sigma
         if obs.full_pose:
             w = np.column_stack([np.repeat(1.0 / sigma[:, None], 3, 1), np.full((obs.rows, 3),
                                  1.0 / options.angular_sigma)])
@@ -407,7 +407,7 @@ def _row_errors(model: ErrorModel, x: Array, obs: Observations) -> tuple[Array, 
 
 
 def _far(values: Array, factor: float) -> np.ndarray:
-    spread = robust_sigma(values) + float(np.median(values))
+    spread = robust_sigma(values) + median(values)
     far: np.ndarray = values > factor * max(spread, 1e-12)
     return far
 

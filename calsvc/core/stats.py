@@ -36,7 +36,20 @@ def error_stats(errors: Array) -> ErrorStats:
     return ErrorStats(float(e.mean()), float(np.sqrt(np.mean(e**2))), float(e.max()), float(e.std()), int(e.size))
 
 
+def median(values: Array) -> float:
+    """``np.median`` of the flattened values, bit for bit (nan with a nan, or when empty), without
+    its NaN check's import of ``numpy.ma`` (0.02 s of a command's start-up)."""
+    v = np.asarray(values, dtype=float).reshape(-1)
+    n = v.size
+    if n == 0 or np.isnan(v).any():
+        return float("nan")
+    if n % 2:
+        return float(np.partition(v, n // 2)[n // 2])
+    part = np.partition(v, [n // 2 - 1, n // 2])
+    return float(np.mean(part[n // 2 - 1 : n // 2 + 1]))
+
+
 def robust_sigma(values: Array) -> float:
     """1.4826 x median absolute deviation: a standard deviation that outliers do not inflate."""
     v = np.asarray(values, dtype=float).reshape(-1)
-    return float(1.4826 * np.median(np.abs(v - np.median(v))))
+    return float(1.4826 * median(np.abs(v - median(v))))

@@ -69,7 +69,9 @@ def looks_like_mm(positions: np.ndarray) -> float | None:
     """The median distance from the origin when positions in 'metres' are more like millimetres."""
     if positions.size == 0:
         return None
-    median = float(np.median(np.linalg.norm(positions.reshape(-1, 3), axis=1)))
+    from calsvc.core.stats import median as median_of
+
+    median = median_of(np.linalg.norm(positions.reshape(-1, 3), axis=1))
     return median if median > 30.0 else None
 
 

@@ -2,17 +2,21 @@
 
 The schema (:mod:`calsvc.robots.schema`) is imported when a table is validated; the bundled
 tables, which the test-suite validates, are turned into chains without it (:func:`load_trusted`),
-so a command on a bundled robot does not pay pydantic's start-up.
+so a command on a bundled robot does not pay pydantic's start-up, nor PyYAML's (about 0.04 s):
+the bundled files keep to a small subset of YAML (``key: scalar``, flow mappings and lists, a
+block list of flow mappings, comments) that :func:`read_flat_yaml` reads; a file outside that
+subset is read by PyYAML (``tests/test_robot_tables.py`` checks both readers agree on every
+bundled table).
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import yaml
 
 from calsvc.core import se3
 from calsvc.core.chain import SerialChain
@@ -74,10 +78,97 @@ def chain_from(data: Mapping[str, Any]) -> SerialChain:
 
 
 def _read(path: Path) -> Any:
+    import yaml
+
     try:
         return yaml.safe_load(path.read_text())
     except (OSError, yaml.YAMLError) as exc:
         raise TableError(f"{path}: cannot read the link table: {exc}") from exc
+
+
+_INT = re.compile(r"[-+]?(0|[1-9][0-9]*)")
+_FLOAT = re.compile(r"[-+]?[0-9]+\.[0-9]*([eE][-+][0-9]+)?")
+_WORD = re.compile(r"[A-Za-z][A-Za-z0-9 _.-]*")
+_SPECIAL = {"true", "false", "yes", "no", "on", "off", "null", "y", "n"}
+
+
+class _Unsupported(Exception):
+    """Outside the subset :func:`read_flat_yaml` reads."""
+
+
+def _scalar(text: str) -> Any:
+    t = text.strip()
+    if _INT.fullmatch(t):
+        return int(t)
+    if _FLOAT.fullmatch(t):
+        return float(t)
+    if _WORD.fullmatch(t) and t.lower() not in _SPECIAL and not t.endswith((" ", ":")):
+        return t
+    raise _Unsupported(t)
+
+
+def _split(body: str) -> list[str]:
+    """Comma-separated items of a flow collection's body, brackets nested."""
+    items, depth, start = [], 0, 0
+    for i, ch in enumerate(body):
+        if ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            items.append(body[start:i])
+            start = i + 1
+    items.append(body[start:])
+    return [i.strip() for i in items if i.strip()]
+
+
+def _value(text: str) -> Any:
+    t = text.strip()
+    if t.startswith("{") and t.endswith("}"):
+        out: dict[str, Any] = {}
+        for item in _split(t[1:-1]):
+            key, sep, val = item.partition(":")
+            if not sep or not _WORD.fullmatch(key.strip()) or key.strip() in out:
+                raise _Unsupported(item)
+            out[key.strip()] = _value(val)
+        return out
+    if t.startswith("[") and t.endswith("]"):
+        return [_value(v) for v in _split(t[1:-1])]
+    return _scalar(t)
+
+
+def read_flat_yaml(text: str) -> dict[str, Any] | None:
+    """The bundled tables' YAML subset as PyYAML reads it; None for anything outside it.
+
+    Top-level ``key: value`` lines (a scalar: int, decimal float or plain word; or a flow
+    mapping / list of them), ``key:`` followed by ``  - {flow mapping}`` items, ``#`` comments.
+    """
+    out: dict[str, Any] = {}
+    current: list[Any] | None = None
+    try:
+        for raw in text.splitlines():
+            line = re.sub(r"(^|\s)#.*$", "", raw).rstrip()
+            if any(c in line for c in "'\"\t&*!|>%@`"):
+                return None
+            if not line.strip():
+                continue
+            if line.startswith("  - ") and current is not None:
+                current.append(_value(line[4:]))
+                continue
+            if line[0].isspace():
+                return None
+            key, sep, val = line.partition(":")
+            if not sep or not _WORD.fullmatch(key) or key in out or (val and not val.startswith(" ")):
+                return None
+            if val.strip():
+                out[key], current = _value(val), None
+            else:
+                out[key] = current = []
+    except _Unsupported:
+        return None
+    if any(v == [] for v in out.values()):
+        return None  # an empty value is null in YAML, not an empty list
+    return out
 
 
 def load_table(path: Path) -> RobotTable:
@@ -97,4 +188,8 @@ def load_table(path: Path) -> RobotTable:
 
 def load_trusted(path: Path) -> SerialChain:
     """The chain of a bundled table, without validation (the test-suite validates every bundled table)."""
-    return chain_from(_read(path))
+    try:
+        data = read_flat_yaml(path.read_text())
+    except OSError as exc:
+        raise TableError(f"{path}: cannot read the link table: {exc}") from exc
+    return chain_from(data if data is not None else _read(path))
