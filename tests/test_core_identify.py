@@ -206,4 +206,7 @@ def test_stacked_joint_motion_matches_the_joint_transform(axis: tuple[float, ...
     joint = Joint("j", np.eye(4), np.array(axis, dtype=float), kind)  # type: ignore[arg-type]
     t = np.array([se3.exp6(rng.normal(0, 1, 6)) for _ in range(50)])
     q = rng.uniform(-3, 3, 50)
-    assert np.allclose(_times_motion(t, joint, q), t @ joint.motion(q), atol=1e-13)
+    stacked = np.ascontiguousarray(t[:, :3].transpose(1, 2, 0))  # (3, 4, R), as the evaluation keeps frames
+    expected = (t @ joint.motion(q))[:, :3].transpose(1, 2, 0)
+    assert np.allclose(_times_motion(stacked, joint, q), expected, atol=1e-13)
+    assert np.allclose(_times_motion(stacked.copy(), joint, q, copy=False), expected, atol=1e-13)

@@ -234,82 +234,110 @@ class ErrorModel:
         return selections
 
     def _evaluate(self, x: Array, obs: Observations, jacobian: bool, joints: bool = True) -> tuple[Array, Array]:
+        """Marker poses (R, 4, 4) and the Jacobian (R, 3 or 6, n) of positions (and world rotations).
+
+        Stacked transforms are kept as (3, 4, R) arrays -- the top three rows of each 4 x 4, the
+        row index last -- so that every elementwise step runs over R contiguous values instead of
+        numpy's slow inner loops of length 3 or 4 over (R, 4, 4) arrays.
+        """
         x = np.asarray(x, dtype=float)
         rows = obs.rows
         q = obs.q
         chain = self.chain
-        # Frames at which each parameter block's local twist acts, (R, 4, 4).
         base = self.base(x)
-        t = np.broadcast_to(base, (rows, 4, 4)).copy()
+        # Frames at which each parameter block's local twist acts: (3, 4) while still constant, then (3, 4, R).
+        t: Array = base[:3]
         joint_frames: list[Array] = []
         joint_jr: list[Array] = []
         for j, joint in enumerate(chain.joints):
             twist, q0 = self.joint_twist(x, j)
-            t = _times(t, joint.placement @ se3.exp6(twist))
+            step = joint.placement @ se3.exp6(twist)
+            t = (np.vstack([t, _BOTTOM]) @ step)[:3] if t.ndim == 2 else _times(t, step)
             joint_frames.append(t)
             if jacobian:
                 joint_jr.append(se3.right_jacobian_se3(twist))
-            t = _times_motion(t, joint, q[:, j] + q0)
+            if t.ndim == 2:
+                t = _times_motion(np.broadcast_to(t[:, :, None], (3, 4, rows)), joint, q[:, j] + q0)
+            else:  # in place unless the Jacobian needs the frame kept
+                t = _times_motion(t, joint, q[:, j] + q0, copy=jacobian)
         tip = _times(t, chain.tip)
         selections = self._selections(obs)
+        if len(selections) == 1:
+            ((m, sel),) = selections.items()
+            marker = _times(tip, self.marker_pose(x, m))
+        else:
+            marker = np.empty((3, 4, rows))
+            for m, sel in selections.items():
+                marker[:, :, sel] = _times(tip[:, :, sel], self.marker_pose(x, m))
         poses = np.empty((rows, 4, 4))
-        for m, sel in selections.items():
-            poses[sel] = _times(tip[sel], self.marker_pose(x, m))
+        poses[:, :3, :] = marker.transpose(2, 0, 1)
+        poses[:, 3, :] = _BOTTOM
         if not jacobian:
             return poses, np.empty(0)
         full = self.full_pose
         # Position-only models need only the 3 position rows: half the memory of (R, 6, n).
         jac = np.zeros((rows, 6 if full else 3, self.size))
-        p = poses[:, :3, 3]
-        jac[:, :, :6] = _twist_effect(np.broadcast_to(base, (rows, 4, 4)), p, se3.right_jacobian_se3(x[:6]), full)
+        p = marker[:, 3]  # (3, R)
+        _put(jac, slice(0, 6), _twist_effect(base[:3, :3], base[:3, 3], p, se3.right_jacobian_se3(x[:6]), full))
         for j in range(chain.dof if joints else 0):
             block = self.blocks[j]
             start = 6 + 6 * j
             # The offset acts about/along the axis right after exp6(twist): the same frame, since a
             # joint's motion leaves its own axis where it is.
             effect = np.column_stack([joint_jr[j] @ block.basis, block.offset_twist])
-            jac[:, :, start : start + 6] = _twist_effect(joint_frames[j], p, effect, full)
+            frame = joint_frames[j]
+            _put(jac, slice(start, start + 6), _twist_effect(frame[:, :3], frame[:, 3], p, effect, full))
         for m, sel in selections.items():
             s = self.marker_slices[m]
+            tip_m = tip if len(selections) == 1 else tip[:, :, sel]
             if full:
-                frame = tip[sel] @ self.marker_pose(x, m)
-                jac[sel, :, s] = _twist_effect(frame, p[sel], se3.right_jacobian_se3(x[s]), True)
+                frame = _times(tip_m, self.marker_pose(x, m))
+                block6 = _twist_effect(frame[:, :3], frame[:, 3], p[:, sel], se3.right_jacobian_se3(x[s]), True)
+                jac[sel, :, s] = block6.transpose(2, 0, 1)
             else:
-                jac[sel, :3, s] = tip[sel, :3, :3] @ self.marker_start[m][:3, :3]
+                # d position / d offset = the tip rotation times the marker's start rotation.
+                rot = np.matmul(self.marker_start[m][:3, :3].T, tip_m[:, :3])  # (3, 3, |sel|)
+                jac[sel, :3, s] = rot.transpose(2, 0, 1)
         return poses, jac
 
 
+_BOTTOM = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def _put(jac: Array, cols: slice, block: Array) -> None:
+    """Write a (rows, k, R) block into the (R, rows, n) Jacobian's columns."""
+    jac[:, :, cols] = block.transpose(2, 0, 1)
+
+
 def _times(t: Array, m: Array) -> Array:
-    """Stacked transforms (R, 4, 4) times one (4, 4): one (4R, 4) x (4, 4) product, not R small ones."""
-    out: Array = (np.ascontiguousarray(t).reshape(-1, 4) @ m).reshape(t.shape)
+    """Stacked transforms (3, 4, R) times one (4, 4): three (4, 4) x (4, R) products."""
+    out: Array = np.matmul(m.T, t)
     return out
 
 
-def _times_motion(t: Array, joint: Joint, angle: Array) -> Array:
-    """``t @ joint.motion(angle)`` for stacked t (R, 4, 4).
+def _times_motion(t: Array, joint: Joint, angle: Array, copy: bool = True) -> Array:
+    """``t @ joint.motion(angle)`` for stacked t (3, 4, R) (in place unless ``copy``).
 
     A revolute joint about +-x, +-y or +-z (nearly every URDF) only mixes two rotation columns;
-    any other axis uses Rodrigues' formula as (3R, 3) products.
+    any other axis uses Rodrigues' formula as (3, 3) x (3, R) products.
     """
-    out = np.array(t)
+    out = np.array(t) if copy else t
     if joint.kind != "revolute":
-        rot = np.ascontiguousarray(t[:, :3, :3]).reshape(-1, 3)
-        out[:, :3, 3] += angle[:, None] * (rot @ joint.axis).reshape(-1, 3)
+        out[:, 3] += angle * np.tensordot(joint.axis, t[:, :3], axes=([0], [1]))
         return out
     aligned = _aligned_axis(joint.axis)
     if aligned is not None:
         # Rotation by sign * angle about e_k moves e_i to c e_i + s e_j, e_j to c e_j - s e_i.
         i, j, sign = aligned
-        s, c = sign * np.sin(angle)[:, None], np.cos(angle)[:, None]
-        a, b = t[:, :3, i], t[:, :3, j]
-        out[:, :3, i] = c * a + s * b
-        out[:, :3, j] = c * b - s * a
+        s, c = sign * np.sin(angle), np.cos(angle)
+        a, b = t[:, i], t[:, j]
+        new_i, new_j = c * a + s * b, c * b - s * a
+        out[:, i], out[:, j] = new_i, new_j
         return out
-    rot = np.ascontiguousarray(t[:, :3, :3]).reshape(-1, 3)
     k, kk = joint._skews
-    s3, c3 = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    n = t.shape[0]
-    out[:, :3, :3] += s3 * (rot @ k).reshape(n, 3, 3) + (1.0 - c3) * (rot @ kk).reshape(n, 3, 3)
+    s3, c3 = np.sin(angle), np.cos(angle)
+    rot = t[:, :3]
+    out[:, :3] = rot + s3 * np.matmul(k.T, rot) + (1.0 - c3) * np.matmul(kk.T, rot)
     return out
 
 
@@ -321,25 +349,31 @@ def _aligned_axis(axis: Array) -> tuple[int, int, float] | None:
     return (k + 1) % 3, (k + 2) % 3, float(np.sign(axis[k]))
 
 
-def _twist_effect(frames: Array, points: Array, effect: Array, full: bool) -> Array:
-    """d(point, world rotation)/d(params) for local twists ``effect @ params`` at ``frames``: (R, 6, k)
-    (the point rows only, (R, 3, k), unless ``full``).
+def _twist_effect(rot: Array, origin: Array, points: Array, effect: Array, full: bool) -> Array:
+    """d(point, world rotation)/d(params) for local twists ``effect @ params`` at frames (``rot``
+    (3, 3) or (3, 3, R), ``origin`` (3,) or (3, R)) moving ``points`` (3, R): (6, k, R) (the point
+    rows only, (3, k, R), unless ``full``).
 
     A local twist (v, w) at a frame (R, t) moves a point p by R v + (R w) x (p - t) and turns the
     world frame by R w.
     """
-    n, k = frames.shape[0], effect.shape[1]
-    flat = np.ascontiguousarray(frames[:, :3, :3]).reshape(n * 3, 3)
-    # One product for both halves: columns [0, k) move the point, [k, 2k) turn the frame.
-    both = (flat @ np.concatenate([effect[:3], effect[3:]], axis=1)).reshape(n, 3, 2 * k)
-    move, turn = both[:, :, :k], both[:, :, k:]
-    lx, ly, lz = (points - frames[:, :3, 3]).T[:, :, None]
-    tx, ty, tz = turn[:, 0], turn[:, 1], turn[:, 2]
-    out = np.empty((n, 6 if full else 3, k))
+    k = effect.shape[1]
+    both_effect = np.concatenate([effect[:3], effect[3:]], axis=1)  # (3, 2k)
+    if rot.ndim == 2:  # one frame for every row
+        both = (rot @ both_effect)[:, :, None]
+        lever = points - origin[:, None]
+    else:
+        # One product for both halves: columns [0, k) move the point, [k, 2k) turn the frame.
+        both = np.matmul(both_effect.T, rot)  # (3, 2k, R)
+        lever = points - origin
+    move, turn = both[:, :k], both[:, k:]
+    lx, ly, lz = lever
+    tx, ty, tz = turn
+    out = np.empty((6 if full else 3, k, points.shape[1]))
     # move + turn x lever, written out: np.cross on these small stacked arrays costs more than the rest.
-    out[:, 0] = move[:, 0] + ty * lz - tz * ly
-    out[:, 1] = move[:, 1] + tz * lx - tx * lz
-    out[:, 2] = move[:, 2] + tx * ly - ty * lx
+    out[0] = move[0] + ty * lz - tz * ly
+    out[1] = move[1] + tz * lx - tx * lz
+    out[2] = move[2] + tx * ly - ty * lx
     if full:
-        out[:, 3:] = turn
+        out[3:] = turn
     return out
