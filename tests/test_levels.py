@@ -257,3 +257,33 @@ def test_an_instrument_scale_error_is_fitted_away_and_stays_against_the_truth() 
     bias = scale * float(np.sqrt(np.mean(np.sum(fresh_true**2, axis=1))))
     assert bias > 10 * SIGMA
     assert rms(predicted, fresh_true) == pytest.approx(bias, rel=0.1)  # the truth: off by the scale
+
+
+@pytest.mark.parametrize("outlier", [False, True])
+def test_scores_from_the_fits_own_jacobian_equal_a_fresh_evaluation(outlier: bool) -> None:
+    """Each level is scored with the Jacobian its fit ended on (no second evaluation); with an outlier
+    pose every level is scored afresh on the poses no fit rejected. Both equal scoring from scratch."""
+    from dataclasses import replace
+
+    from calsvc.core.selection import _rms_error, linearised_cv_errors
+
+    world, cal, _, _, torques = _world("compliance", poses=40)
+    opts = IdentifyOptions(default_sigma=SIGMA)
+    if outlier:
+        position = cal.position.copy()  # type: ignore[attr-defined]
+        position[cal.pose == cal.pose[0]] += 3e-3  # type: ignore[attr-defined]
+        cal = replace(cal, position=position)  # type: ignore[type-var]
+    sel = select_model(world.nominal, cal, marker0=nominal_markers(world), options=opts, torques=torques,
+                       levels=("frame", "geometric", "compliance"))
+    rejected = np.zeros(cal.rows, dtype=bool)  # type: ignore[attr-defined]
+    for s in sel.scores:
+        assert s.result is not None
+        rejected |= s.result.outliers
+    assert rejected.any() == outlier
+    clean = cal.subset(~rejected) if outlier else cal  # type: ignore[attr-defined]
+    fold = pose_folds(cal.pose, 5)[~rejected]  # type: ignore[attr-defined]
+    for s in sel.scores:
+        assert s.result is not None
+        sq = linearised_cv_errors(s.result, clean, fold, opts)
+        np.testing.assert_allclose(s.cv_rms, np.sqrt(np.mean(sq)), rtol=1e-12)
+        np.testing.assert_allclose(s.fit_rms, _rms_error(s.result, clean), rtol=1e-12)

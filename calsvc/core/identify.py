@@ -508,6 +508,7 @@ def calibrate(
     options: IdentifyOptions | None = None,
     model_factory: Callable[[Array], ErrorModel] | None = None,
     warm: CalibrationResult | None = None,
+    linearisation: dict[str, Array] | None = None,
 ) -> CalibrationResult:
     """Identify ``chain``'s real geometry, base and markers from ``observations``.
 
@@ -518,6 +519,13 @@ def calibrate(
     marker offsets (e.g. the previous, simpler model level). Its "before" fit is reused (it
     depends only on the nominal kinematics) and the after fit starts from its parameter values,
     matched by name: the same minimum in fewer iterations.
+
+    ``linearisation``: a dict that receives the fit's unweighted residuals ``r`` and Jacobian
+    ``jac`` (at least its fitted parameters' columns) at the result's ``x`` on all of
+    ``observations``, when the final fit
+    used all of them (no outlier left out) and evaluated them there anyway (its covariance);
+    left empty otherwise. The model selection scores each level with it instead of evaluating
+    the Jacobian again.
     """
     opts = options or IdentifyOptions()
     started = time.perf_counter()
@@ -633,6 +641,10 @@ def calibrate(
         after = _solve(after_problem, fit_opts)
         x = after.x
         cov, share = _posterior(after_problem, x[active])
+    if linearisation is not None and after_problem.obs is obs:
+        final = after_problem.shared.get(x.tobytes() + bytes([after_problem.joints]))
+        if final is not None:
+            linearisation["r"], linearisation["jac"] = final
     # Uncertainty.
     r = after_problem.data_residuals(x[active])
     dof = max(r.size - float(np.sum(share)), 1.0)

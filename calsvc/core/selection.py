@@ -109,16 +109,17 @@ def fit_level(
     level: str, chain: SerialChain, observations: Observations, validation: Observations | None = None,
     marker0: Mapping[str, Array] | None = None, base0: Array | None = None,
     options: IdentifyOptions | None = None, torques: Callable[[Array], Array] | None = None,
-    warm: CalibrationResult | None = None,
+    warm: CalibrationResult | None = None, linearisation: dict[str, Array] | None = None,
 ) -> CalibrationResult:
-    """:func:`calibrate` at one model level (``warm``: a simpler level's fit to start from)."""
+    """:func:`calibrate` at one model level (``warm``: a simpler level's fit to start from;
+    ``linearisation``: see :func:`calibrate`)."""
     opts = level_options(options or IdentifyOptions())
     starts = dict(marker0 or {})
     factory = level_model_factory(level, chain, observations, starts, torques)
     names = factory(np.eye(4)).names
     free = level_free(level, names, chain, opts.free)
     return calibrate(chain, observations, validation, marker0=starts, base0=base0,
-                     options=replace(opts, free=free), model_factory=factory, warm=warm)
+                     options=replace(opts, free=free), model_factory=factory, warm=warm, linearisation=linearisation)
 
 
 @dataclass
@@ -232,19 +233,24 @@ def _prior_precision(result: CalibrationResult, active: list[int]) -> Array:
 
 def linearised_cv_errors(
     result: CalibrationResult, obs: Observations, fold: np.ndarray, options: IdentifyOptions,
+    linearisation: Mapping[str, Array] | None = None,
 ) -> Array:
     """Held-out squared position error (m^2) of every row, its fold predicted by the Gauss-Newton refit on the others.
 
     ``fold`` is each row's fold index (rows of one pose share it). The refit starts at the
     all-pose solution and moves the parameters the fit identified, with the fit's own weights:
     its data weights (stated sigma x estimated noise scale) and its prior rows (MAP). A fold whose
-    refit is singular or not finite gets ``inf`` on its rows.
+    refit is singular or not finite gets ``inf`` on its rows. ``linearisation``: the fit's own
+    residuals and Jacobian at its solution on ``obs`` (:func:`calibrate`'s), else evaluated here.
     """
     model, x = result.model, result.x
     index = {n: i for i, n in enumerate(model.names)}
     active = [index[p.name] for p in result.parameters]
     angular = 1.0 if obs.full_pose else 0.0
-    r, jac = model.residuals_and_jacobian(x, obs, angular)
+    if linearisation:
+        r, jac = linearisation["r"], linearisation["jac"]
+    else:
+        r, jac = model.residuals_and_jacobian(x, obs, angular)
     per_row = 6 if obs.full_pose else 3
     w = _fit_weights(result, obs, options)
     rw = r * w
@@ -398,6 +404,9 @@ def select_model(
     torques = _remembered(torques)
     fits: dict[str, CalibrationResult] = {}
     notes: dict[str, str] = {}
+    # Each level scored on every pose right after its fit, with the fit's own final Jacobian (no
+    # second evaluation, none kept): what the scoring below uses when no fit left out an outlier.
+    early: dict[str, tuple[Array, float]] = {}
     for level in ordered:
         if level == "compliance" and torques is None:
             notes[level] = "skipped: no gravity model"
@@ -405,11 +414,19 @@ def select_model(
         try:
             # Each level starts from the previous one's fit (the same minimum in fewer iterations).
             warm = fits[list(fits)[-1]] if fits else None
-            fits[level] = fit_level(level, chain, obs, validation, marker0, base0, opts, torques, warm)
+            final: dict[str, Array] = {}
+            fits[level] = fitted = fit_level(level, chain, obs, validation, marker0, base0, opts, torques, warm, final)
         except InsufficientData as exc:
             if level in ("nominal", "frame"):
                 raise
             notes[level] = f"not identifiable from these poses ({exc})"
+            continue
+        if final and not fitted.outliers.any():
+            per_row = 6 if obs.full_pose else 3
+            position = final["r"].reshape(obs.rows, per_row)[:, :3]
+            early[level] = (linearised_cv_errors(fitted, obs, fold, opts, final),
+                            float(np.sqrt(np.mean(np.sum(position**2, axis=1)))))
+        del final
     # Score every level on the same rows: those no fit calls an outlier.
     outlier = np.zeros(obs.rows, dtype=bool)
     for each in fits.values():
@@ -423,7 +440,10 @@ def select_model(
         if fit is None:
             scores.append(LevelScore(level, 0, float("inf"), float("inf"), [], float("nan"), None, notes[level]))
             continue
-        sq = linearised_cv_errors(fit, clean, clean_fold, opts)
+        if clean is obs and level in early:
+            sq, fit_rms = early[level]
+        else:
+            sq, fit_rms = linearised_cv_errors(fit, clean, clean_fold, opts), _rms_error(fit, clean)
         per_fold = [float(np.sqrt(np.mean(sq[clean_fold == f]))) for f in np.unique(clean_fold)]
         arr = np.array(per_fold)
         finite = bool(np.all(np.isfinite(arr)))
@@ -432,7 +452,7 @@ def select_model(
             se = float(np.std(arr, ddof=1) / np.sqrt(len(arr))) if len(arr) > 1 else 0.0
         else:
             cv = se = float("inf")
-        scores.append(LevelScore(level, len(fit.parameters), cv, se, per_fold, _rms_error(fit, clean), fit,
+        scores.append(LevelScore(level, len(fit.parameters), cv, se, per_fold, fit_rms, fit,
                                  notes.get(level, ""), pose_sums(sq, clean.pose) if finite else None))
     _pair_with_best(scores, clean.rows)
     chosen = choose(scores)
