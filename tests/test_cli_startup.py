@@ -98,7 +98,7 @@ print("BLAS:" + ",".join(str(n) for n in blas), "CODE:" + str(code))
 
 
 @pytest.mark.parametrize("json_flag", [["--json"], []])
-def test_identify_imports_no_pinocchio_yaml_or_scipy_and_starts_blas_single_threaded(
+def test_identify_imports_no_pinocchio_yaml_scipy_or_numpy_ma_and_starts_blas_single_threaded(
         tmp_path: Path, json_flag: list[str]) -> None:
     from calsvc import robots
     from calsvc.io.observations import write_csv
@@ -108,7 +108,7 @@ def test_identify_imports_no_pinocchio_yaml_or_scipy_and_starts_blas_single_thre
     argv = ["identify", "--robot", "irb2000", "--observations", str(tmp_path / "cal.csv"), "--sigma", "2e-5",
             "--out", str(tmp_path / "out"), *json_flag]
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
-    proc = subprocess.run([sys.executable, "-c", IDENTIFY_PROBE.format(argv=argv, heavy=(*HEAVY, "yaml"))],
+    proc = subprocess.run([sys.executable, "-c", IDENTIFY_PROBE.format(argv=argv, heavy=(*HEAVY, "yaml", "numpy.ma"))],
                           capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()

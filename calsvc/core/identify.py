@@ -34,7 +34,7 @@ from calsvc.core.chain import SerialChain
 from calsvc.core.errormodel import ErrorModel
 from calsvc.core.frames import register
 from calsvc.core.identifiability import Identifiability, analyse
-from calsvc.core.observations import Observations
+from calsvc.core.observations import Observations, distinct
 from calsvc.core.priors import DEFAULT_GROUPS, Priors
 from calsvc.core.se3 import Array
 from calsvc.core.stats import ErrorStats, error_stats, median, position_errors, robust_sigma
@@ -234,7 +234,7 @@ class CalibrationResult:
 def _pose_ids(mask: np.ndarray, pose: np.ndarray) -> list[int]:
     if mask.size == 0 or mask.size != pose.size:
         return []
-    return [int(p) for p in np.unique(pose[mask])]
+    return [int(p) for p in distinct(pose[mask])]
 
 
 def _pose_dict(t: Array) -> dict[str, list[float]]:
@@ -419,7 +419,7 @@ def _flag_outliers(model: ErrorModel, x: Array, obs: Observations, opts: Identif
     rows = _far(e, opts.outlier_sigma)
     if angle is not None:
         rows |= _far(angle, opts.outlier_sigma)
-    flagged: np.ndarray = np.isin(obs.pose, np.unique(obs.pose[rows]))
+    flagged: np.ndarray = np.isin(obs.pose, distinct(obs.pose[rows]))
     return flagged
 
 
@@ -598,7 +598,7 @@ def calibrate(
         if not np.any(outliers & ~rejected):
             break
         total = rejected | outliers
-        n_out = len(np.unique(obs.pose[total]))
+        n_out = len(distinct(obs.pose[total]))
         if n_out > opts.max_outlier_fraction * obs.n_poses:
             warnings.append(
                 f"{n_out} of {obs.n_poses} poses disagree with the model by more than {opts.outlier_sigma:g} x "
@@ -679,8 +679,8 @@ def calibrate(
     val_outliers = np.zeros(0, dtype=bool)
     if validation is not None:
         val_outliers = _flag_outliers(model, x, validation, opts)
-        if len(np.unique(validation.pose[val_outliers])) > opts.max_outlier_fraction * validation.n_poses:
-            warnings.append(f"{len(np.unique(validation.pose[val_outliers]))} of {validation.n_poses} validation "
+        if len(distinct(validation.pose[val_outliers])) > opts.max_outlier_fraction * validation.n_poses:
+            warnings.append(f"{len(distinct(validation.pose[val_outliers]))} of {validation.n_poses} validation "
                             "poses disagree with the calibrated model: too many to be outliers, all kept")
             val_outliers = np.zeros(validation.rows, dtype=bool)
     statistics: dict[str, dict[str, ErrorStats]] = {}
@@ -702,10 +702,10 @@ def calibrate(
             per_marker[m][f"{label}_after"] = error_stats(e_after[sel])
     if np.any(outliers):
         warnings.append(
-            f"{len(np.unique(obs.pose[outliers]))} calibration poses look like outliers (a marker > "
+            f"{len(distinct(obs.pose[outliers]))} calibration poses look like outliers (a marker > "
             f"{opts.outlier_sigma:g} x the typical error): left out of the fit and the statistics")
     if np.any(val_outliers):
-        warnings.append(f"{len(np.unique(validation.pose[val_outliers]))} validation poses look like "  # type: ignore[union-attr]
+        warnings.append(f"{len(distinct(validation.pose[val_outliers]))} validation poses look like "  # type: ignore[union-attr]
                         "outliers: left out of the validation statistics")
     if held:
         warnings.append(f"{len(held)} identifiable parameters were not determined by the data (most of their "

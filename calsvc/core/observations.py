@@ -10,6 +10,16 @@ import numpy as np
 from calsvc.core.se3 import Array
 
 
+def distinct(values: np.ndarray) -> np.ndarray:
+    """The sorted distinct values of an integer array: ``np.unique`` without its masked-array
+    check, which imports ``numpy.ma`` (0.02 s of a command's start-up)."""
+    s = np.sort(np.asarray(values).reshape(-1))
+    if s.size < 2:
+        return s
+    out: np.ndarray = s[np.concatenate(([True], s[1:] != s[:-1]))]
+    return out
+
+
 @dataclass(frozen=True)
 class Observations:
     """Rows of (pose id, joint vector, marker name, measured position [, orientation]).
@@ -46,7 +56,7 @@ class Observations:
 
     @property
     def n_poses(self) -> int:
-        return len(np.unique(self.pose))
+        return len(distinct(self.pose))
 
     def subset(self, mask: np.ndarray) -> Observations:
         mask = np.asarray(mask)

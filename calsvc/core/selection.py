@@ -40,7 +40,7 @@ from calsvc.core.cyclic import CyclicErrorModel
 from calsvc.core.errormodel import ErrorModel
 from calsvc.core.identify import CalibrationResult, IdentifyOptions, InsufficientData, calibrate, initial_base
 from calsvc.core.levels import DESCRIPTIONS, GEOMETRIC_LEVELS, LEVELS
-from calsvc.core.observations import Observations
+from calsvc.core.observations import Observations, distinct
 from calsvc.core.priors import DEFAULT_GROUPS
 from calsvc.core.se3 import Array
 from calsvc.core.threads import single_blas_thread
@@ -184,7 +184,7 @@ class Selection:
 
 def pose_folds(pose: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
     """A fold index per row: poses shuffled (seeded) and dealt into ``folds`` groups."""
-    ids = np.unique(pose)
+    ids = distinct(pose)
     if folds < 2:
         raise ValueError("cross-validation needs at least 2 folds")
     k = min(folds, len(ids))
@@ -266,7 +266,7 @@ def linearised_cv_errors(
     a_all = js.T @ js + np.diag(ps)
     g_all = js.T @ rw + pg
     out = np.full(obs.rows, np.inf)
-    for f in np.unique(fold):
+    for f in distinct(fold):
         held = fold[row_of] == f
         a = a_all - js[held].T @ js[held]
         g = g_all - js[held].T @ rw[held]
@@ -288,7 +288,7 @@ def linearised_cv(
 ) -> list[float]:
     """Held-out RMS position error (m) per fold (:func:`linearised_cv_errors` pooled by fold)."""
     sq = linearised_cv_errors(result, obs, fold, options)
-    return [float(np.sqrt(np.mean(sq[fold == f]))) for f in np.unique(fold)]
+    return [float(np.sqrt(np.mean(sq[fold == f]))) for f in distinct(fold)]
 
 
 def pose_sums(sq: Array, pose: np.ndarray) -> Array:
@@ -400,7 +400,7 @@ def select_model(
     if base0 is None:  # one registration for every level
         base0 = initial_base(chain, obs, dict(marker0 or {}))
     fold = pose_folds(obs.pose, folds, seed)
-    k = len(np.unique(fold))
+    k = len(distinct(fold))
     torques = _remembered(torques)
     fits: dict[str, CalibrationResult] = {}
     notes: dict[str, str] = {}
@@ -444,7 +444,7 @@ def select_model(
             sq, fit_rms = early[level]
         else:
             sq, fit_rms = linearised_cv_errors(fit, clean, clean_fold, opts), _rms_error(fit, clean)
-        per_fold = [float(np.sqrt(np.mean(sq[clean_fold == f]))) for f in np.unique(clean_fold)]
+        per_fold = [float(np.sqrt(np.mean(sq[clean_fold == f]))) for f in distinct(clean_fold)]
         arr = np.array(per_fold)
         finite = bool(np.all(np.isfinite(arr)))
         if finite:

@@ -157,7 +157,10 @@ def read_errors_csv(path: Path | str) -> PoseErrors:
 
 def read_regions(path: Path | str) -> dict[int, str]:
     """The optional ``region`` column of an observation CSV, by pose id (empty if there is none)."""
-    rows = list(csv.DictReader(Path(path).read_text().splitlines()))
+    lines = Path(path).read_text().splitlines()
+    if not lines or "region" not in next(csv.reader(lines[:1]), []):
+        return {}  # no region column: the rows need not be parsed
+    rows = list(csv.DictReader(lines))
     if not rows or "region" not in rows[0]:
         return {}
     out: dict[int, str] = {}
