@@ -119,3 +119,24 @@ def test_identify_imports_no_pinocchio_yaml_scipy_or_numpy_ma_and_starts_blas_si
     blas = next(x for x in lines if x.startswith("BLAS:"))
     assert blas.split() == ["BLAS:1", "CODE:0"]
     assert (tmp_path / "out" / "model.json").exists()
+
+
+def test_identify_as_the_process_exits_quickly_with_its_whole_output_and_status(tmp_path: Path) -> None:
+    """Run as the process itself, identify ends with os._exit after flushing: stdout complete, the
+    status kept (0, or 2 for bad input with its one line)."""
+    import json
+
+    from calsvc import robots
+    from calsvc.io.observations import write_csv
+    from tests.simdata import Truth
+
+    write_csv(tmp_path / "cal.csv", Truth(robots.load("irb2000"), seed=4).observe(30, sigma=20e-6))
+    cmd = [sys.executable, "-m", "calsvc.cli.main", "identify", "--robot", "irb2000", "--observations",
+           str(tmp_path / "cal.csv"), "--sigma", "2e-5", "--out", str(tmp_path / "out"), "--json"]
+    root = Path(__file__).resolve().parents[1]
+    ok = subprocess.run(cmd, capture_output=True, text=True, cwd=root)
+    assert ok.returncode == 0, ok.stderr
+    report = json.loads(ok.stdout)  # the whole document: the exit did not cut it short
+    assert report["results"] == str(tmp_path / "out") and (tmp_path / "out" / "report.json").exists()
+    bad = subprocess.run([*cmd[:-1], "--sigma", "-1"], capture_output=True, text=True, cwd=root)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--sigma" in bad.stderr

@@ -145,18 +145,41 @@ def build_parser(argv: Sequence[str] | None = None, everything: bool = False) ->
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    try:
-        return _main(argv)
-    except KeyboardInterrupt:  # Ctrl-C at any moment, even while the commands are being imported
-        print("calsvc: interrupted", file=sys.stderr)
-        return 130
-
-
 SINGLE_BLAS_COMMANDS = frozenset({"identify", "sphere-fit"})
 """Commands whose numerics run with one BLAS thread anyway (:func:`calsvc.core.threads.single_blas_thread`):
 OpenBLAS is told so before numpy loads it, which spares it starting a thread pool (about 0.05 s
 of the command's start-up on this 2-core machine). A user's own ``OPENBLAS_NUM_THREADS`` wins."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        code = _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C at any moment, even while the commands are being imported
+        print("calsvc: interrupted", file=sys.stderr)
+        return 130
+    if argv is None and _chosen(sys.argv[1:]) in QUICK_EXIT_COMMANDS:
+        _exit_now(code)
+    return code
+
+
+QUICK_EXIT_COMMANDS = SINGLE_BLAS_COMMANDS
+"""Batch commands run as the process itself (``argv`` from the command line) end with
+:func:`os._exit` once their output is flushed: tearing down the interpreter (every module, numpy's
+arrays) costs 0.04 s and does nothing for them -- their files are written and closed, no thread
+or atexit handler of theirs is left. Called with an ``argv`` (tests, other Python code), main returns."""
+
+
+def _exit_now(code: int) -> None:
+    import os
+
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except BrokenPipeError:  # the reader went away (`| head`), as _main reports it
+        os._exit(141)
+    if "logging" in sys.modules:
+        sys.modules["logging"].shutdown()
+    os._exit(code)
 
 
 def _one_blas_thread(argv: Sequence[str] | None) -> None:
