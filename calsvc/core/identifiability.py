@@ -82,15 +82,18 @@ def analyse(
     # Column norms and, for a tall matrix, the small R factor, block by block (R of [R; next rows]):
     # a large data set's Jacobian (hundreds of MB) is never copied whole.
     rows = jac.shape[0]
-    norms = np.sqrt(sum(np.einsum("ij,ij->j", jac[b:b + _CHUNK, cand], jac[b:b + _CHUNK, cand])
-                        for b in range(0, max(rows, 1), _CHUNK)))
+    every = cand == list(range(jac.shape[1]))
+    norms = np.sqrt(sum(np.einsum("ij,ij->j", block, block) for block in
+                        (jac[b:b + _CHUNK] if every else jac[b:b + _CHUNK, cand]
+                         for b in range(0, max(rows, 1), _CHUNK))))
     zero = norms <= 1e-12 * max(float(norms.max(initial=0.0)), 1e-300)
     factor = np.where(zero, 0.0, 1.0 / np.where(norms > 0, norms, 1.0))
     if rows > len(cand):
         # Inner products are all the greedy step needs: the small R factor of a QR has the same ones.
         scaled = np.zeros((0, len(cand)))
         for b in range(0, rows, _CHUNK):
-            scaled = np.asarray(np.linalg.qr(np.vstack([scaled, jac[b:b + _CHUNK, cand] * factor]), mode="r"),
+            block = (jac[b:b + _CHUNK] if every else jac[b:b + _CHUNK, cand]) * factor
+            scaled = np.asarray(np.linalg.qr(np.vstack([scaled, block]) if len(scaled) else block, mode="r"),
                                 dtype=float)
     else:
         scaled = jac[:, cand] * factor

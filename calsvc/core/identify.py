@@ -255,12 +255,16 @@ class _Problem:
 
     def __init__(self, model: ErrorModel, obs: Observations, active: list[int], x0: Array,
                  options: IdentifyOptions, shared: dict[bytes, tuple[Array, Array]] | None = None,
-                 prior_sigma: Array | None = None, noise: tuple[float, float] = (1.0, 1.0)) -> None:
+                 prior_sigma: Array | None = None, noise: tuple[float, float] = (1.0, 1.0),
+                 needed: list[int] | None = None) -> None:
         self.model, self.obs, self.active, self.x0 = model, obs, active, x0
         # Full-parameter evaluations shared between the problems of one calibration (the
         # identifiability probe and the fit start at the same point).
         self.shared = {} if shared is None else shared
-        self.joints = any(not model.names[i].startswith(("base.", "marker.")) for i in active)
+        # The joint columns are evaluated only when a parameter that is used (``needed``, default
+        # the active ones) is a joint's: base and marker fits leave them zero.
+        self.joints = any(not model.names[i].startswith(("base.", "marker.")) for i in
+                          (active if needed is None else needed))
         sigma = obs.sigma if obs.sigma is not None else np.full(obs.rows, options.default_sigma)
         sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, options.default_sigma)
         self.stated_sigma = median(sigma) if sigma.size else options.default_sigma
@@ -563,7 +567,7 @@ def calibrate(
     prior_sigma = _prior_sigma(model, opts.priors)
     x_struct = _structure_point(model, before.x, prior_sigma)
     shared: dict[bytes, tuple[Array, Array]] = {}
-    probe = _Problem(model, obs, list(range(model.size)), x_struct, opts, shared)
+    probe = _Problem(model, obs, list(range(model.size)), x_struct, opts, shared, needed=candidates)
     ident = analyse(probe.jacobian(x_struct), model.names, opts.tol, candidates)
     del probe  # its weighted copy of the full Jacobian
     warnings: list[str] = []
@@ -583,7 +587,11 @@ def calibrate(
             "determined (spread the joints over more of their range)"
         )
     active = list(ident.kept)
-    start = _warm_start(model, before.x, active, warm if warm is not None and _same_start(warm.model, model) else None)
+    # A warm fit that fitted only base and markers (a simpler level) starts no nearer than the
+    # before fit, which fitted those same parameters on these data: start from it instead.
+    richer = warm is not None and any(not p.name.startswith(("base.", "marker.")) for p in warm.parameters)
+    start = _warm_start(model, before.x, active, warm if warm is not None and richer and _same_start(warm.model, model)
+                        else None)
     after_problem = _Problem(model, obs, active, start, opts, shared if start is before.x else None, prior_sigma)
     after = _solve(after_problem, opts)
     if not after.success:
