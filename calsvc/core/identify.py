@@ -359,7 +359,10 @@ def _levenberg_marquardt(problem: _Problem, z: Array, max_iterations: int) -> Fi
     jac = problem.jacobian(z)  # first: it evaluates the residuals too, which residuals() then reuses
     r = problem.residuals(z)
     cost = float(r @ r)
-    lam, nu = 1e-4, 2.0
+    # Start nearly Gauss-Newton: the fits start close (registration, warm starts) and the scaled
+    # normal matrix's weak directions (prior-held parameters, eigenvalues well below 1e-4) would be
+    # damped into many small steps by a larger start (the cyclic level took 7 iterations, now 3).
+    lam, nu = 1e-8, 2.0
     for iteration in range(1, max_iterations + 1):
         scale = np.linalg.norm(jac, axis=0)
         scale = np.where(scale > 0, scale, 1.0)
