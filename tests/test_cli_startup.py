@@ -98,7 +98,7 @@ print("BLAS:" + ",".join(str(n) for n in blas), "CODE:" + str(code))
 
 
 @pytest.mark.parametrize("json_flag", [["--json"], []])
-def test_identify_imports_no_pinocchio_yaml_scipy_or_numpy_ma_and_starts_blas_single_threaded(
+def test_identify_imports_no_pinocchio_yaml_scipy_rich_or_numpy_ma_and_starts_blas_single_threaded(
         tmp_path: Path, json_flag: list[str]) -> None:
     from calsvc import robots
     from calsvc.io.observations import write_csv
@@ -114,8 +114,8 @@ def test_identify_imports_no_pinocchio_yaml_scipy_or_numpy_ma_and_starts_blas_si
     lines = proc.stdout.splitlines()
     imported = next(x for x in lines if x.startswith("IMPORTED:")).removeprefix("IMPORTED:").split(",")
     # The compliance levels' gravity torques come from calsvc.core.gravity, the bundled table from the
-    # flat reader; only the terminal table needs rich.
-    assert [m for m in imported if m] == ([] if json_flag else ["rich"])
+    # flat reader, the terminal tables from calsvc.cli.textable.
+    assert [m for m in imported if m] == []
     blas = next(x for x in lines if x.startswith("BLAS:"))
     assert blas.split() == ["BLAS:1", "CODE:0"]
     assert (tmp_path / "out" / "model.json").exists()
@@ -140,3 +140,45 @@ def test_identify_as_the_process_exits_quickly_with_its_whole_output_and_status(
     assert report["results"] == str(tmp_path / "out") and (tmp_path / "out" / "report.json").exists()
     bad = subprocess.run([*cmd[:-1], "--sigma", "-1"], capture_output=True, text=True, cwd=root)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--sigma" in bad.stderr
+
+
+@pytest.mark.parametrize("title", ["irb2000: position error (mm)", "model levels: 5-fold cross-validation by pose (mm)",
+                                   "x", "ab"])
+def test_the_plain_tables_draw_what_rich_draws(title: str) -> None:
+    import io
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from calsvc.cli.textable import render
+
+    columns = [("set", "left"), ("", "left"), ("mean", "right"), ("± s.e.", "right"), ("n", "right")]
+    rows = [["calibration", "before", "1.2718", "+0.0021 ± 0.0014", "99"],
+            ["validation (mrad)", "after", "0.0433", "-", "1000"]]
+    table = Table(title=title)
+    for head, justify in columns:
+        table.add_column(head, justify=justify)  # type: ignore[arg-type]
+    for row in rows:
+        table.add_row(*row)
+    buf = io.StringIO()
+    Console(file=buf, width=200, color_system=None).print(table)
+    assert render(title, columns, rows) == "\n".join(line.rstrip() for line in buf.getvalue().rstrip("\n").split("\n"))
+
+
+def test_the_status_line_shows_on_a_terminal_only_and_is_erased() -> None:
+    import io
+
+    from calsvc.cli.main import status_line
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    term, pipe = Terminal(), io.StringIO()
+    for stream in (term, pipe):
+        with status_line("identifying irb2000 from 30 poses", stream=stream):
+            pass
+    assert term.getvalue() == "identifying irb2000 from 30 poses ...\r\033[K" and pipe.getvalue() == ""
+    with status_line("quiet", quiet=True, stream=term):
+        pass
+    assert "quiet" not in term.getvalue()

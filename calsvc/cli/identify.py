@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from calsvc.cli import levels
-from calsvc.cli.main import UsageError, busy
+from calsvc.cli.main import UsageError, status_line
 from calsvc.io.units import UNITS_HELP, Units, parse_units
 
 IDENTIFY_DESCRIPTION = """\
@@ -293,7 +293,7 @@ def run_identify(args: argparse.Namespace) -> int:
                               priors=priors, outlier_sigma=args.outlier_sigma,
                               refit_without_outliers=not args.keep_outliers)
     try:
-        with busy(f"identifying {chain.name} from {cal.n_poses} poses", quiet=args.json):
+        with status_line(f"identifying {chain.name} from {cal.n_poses} poses", quiet=args.json):
             fitted = levels.identify_level(args, source, cal, val, markers, options, base0=base0)
     except PriorError as exc:
         raise UsageError(f"--prior: {exc}") from None
@@ -326,27 +326,23 @@ def run_identify(args: argparse.Namespace) -> int:
 
 
 def print_summary(report: dict, out: Path) -> None:  # type: ignore[type-arg]
-    from rich.console import Console
-    from rich.table import Table
+    from calsvc.cli.textable import render
 
-    console = Console()
-    table = Table(title=f"{report['robot']}: position error (mm)")
-    for col in ("set", "", "mean", "RMS", "max", "std", "n"):
-        table.add_column(col, justify="right" if col not in ("set", "") else "left")
+    rows = []
     for label, phases in report["statistics"].items():
         for phase in ("before", "after"):
             st = phases[phase]
-            table.add_row(label, phase, *(f"{st[k] * 1e3:.4f}" for k in ("mean", "rms", "max", "std")),
-                          str(st["count"]))
+            rows.append([label, phase, *(f"{st[k] * 1e3:.4f}" for k in ("mean", "rms", "max", "std")), str(st["count"])])
     orientation = report.get("orientation_statistics") or {}
     for label, phases in orientation.items():
         for phase in ("before", "after"):
             st = phases[phase]
-            table.add_row(f"{label} (mrad)", phase, *(f"{st[k] * 1e3:.4f}" for k in ("mean", "rms", "max", "std")),
-                          str(st["count"]))
-    console.print(table)
+            rows.append([f"{label} (mrad)", phase, *(f"{st[k] * 1e3:.4f}" for k in ("mean", "rms", "max", "std")),
+                         str(st["count"])])
+    columns = [(col, "left" if col in ("set", "") else "right") for col in ("set", "", "mean", "RMS", "max", "std", "n")]
+    print(render(f"{report['robot']}: position error (mm)", columns, rows))
     held = len(report.get("held_at_nominal") or [])
-    console.print(
+    print(
         f"{report['identifiable']} of {report['candidates']} parameters identifiable"
         + (f", {report['identifiable'] - held} determined by the data ({held} held at nominal)" if held else "")
         + f", condition number {report['condition_number']:.3g}; results in {out}"
@@ -357,9 +353,10 @@ def print_summary(report: dict, out: Path) -> None:  # type: ignore[type-arg]
         if noise.get("angular_sigma") is not None:
             line += (f"; angular stated {noise['stated_angular_sigma'] * 1e3:.3g} mrad, "
                      f"residuals {noise['angular_sigma'] * 1e3:.3g} mrad")
-        console.print(line)
+        print(line)
+    tty = sys.stdout.isatty()
     for w in report["warnings"]:
-        console.print(f"[yellow]warning:[/] {w}")
+        print(("\033[33mwarning:\033[0m " if tty else "warning: ") + w)
 
 
 def read_points(path: Path, units: Units, command: str) -> np.ndarray:

@@ -99,14 +99,13 @@ def identify_level(args: argparse.Namespace, source: ModelSource, cal: Observati
 
 
 def print_selection(selection: Selection) -> None:
-    from rich.console import Console
-    from rich.table import Table
+    from calsvc.cli.textable import render
 
-    table = Table(title=f"model levels: {selection.folds}-fold cross-validation by pose (mm)")
-    for col in ("level", "parameters", "CV RMS", "± s.e.", "vs best ± paired s.e.", "fit RMS", ""):
-        table.add_column(col, justify="left" if col in ("level", "") else "right")
+    heads = ("level", "parameters", "CV RMS", "± s.e.", "vs best ± paired s.e.", "fit RMS", "")
+    columns = [(col, "left" if col in ("level", "") else "right") for col in heads]
     finite = [s.cv_rms for s in selection.scores if np.isfinite(s.cv_rms)]
     best = min(finite) if finite else float("nan")
+    rows = []
     for s in selection.scores:
         cv = f"{s.cv_rms * 1e3:.4f}" if np.isfinite(s.cv_rms) else "-"
         se = f"{s.cv_se * 1e3:.4f}" if np.isfinite(s.cv_se) else "-"
@@ -114,5 +113,5 @@ def print_selection(selection: Selection) -> None:
                   if np.isfinite(s.cv_rms) and np.isfinite(s.paired_se) else "-")
         fit = f"{s.fit_rms * 1e3:.4f}" if np.isfinite(s.fit_rms) else "-"
         mark = "chosen" if s.level == selection.chosen else (s.note[:40] if s.note else "")
-        table.add_row(s.level, str(s.parameters) if s.result is not None else "-", cv, se, paired, fit, mark)
-    Console().print(table)
+        rows.append([s.level, str(s.parameters) if s.result is not None else "-", cv, se, paired, fit, mark])
+    print(render(f"model levels: {selection.folds}-fold cross-validation by pose (mm)", columns, rows))

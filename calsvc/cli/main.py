@@ -12,9 +12,10 @@ failure at run time.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from calsvc import __version__
@@ -68,6 +69,24 @@ def busy(message: str, quiet: bool = False) -> Any:
     if not console.is_terminal:
         return contextlib.nullcontext()
     return console.status(message)
+
+
+@contextlib.contextmanager
+def status_line(message: str, quiet: bool = False, stream: Any = None) -> Iterator[None]:
+    """A one-line status on stderr for a step of a second or so, erased when it ends; nothing when
+    quiet or without a terminal. Plain text: no rich import (its spinner costs a short command
+    more than the step it decorates)."""
+    out = sys.stderr if stream is None else stream
+    show = not quiet and out.isatty()
+    if show:
+        out.write(f"{message} ...")
+        out.flush()
+    try:
+        yield
+    finally:
+        if show:
+            out.write("\r\033[K")
+            out.flush()
 
 
 class UsageError(Exception):
