@@ -46,6 +46,8 @@ class CompliantErrorModel(ErrorModel):
     """Joint names with a compliance parameter; default every revolute joint."""
     _tau_key: bytes = field(default=b"", repr=False)
     _tau: Array = field(default_factory=lambda: np.empty(0), repr=False)
+    _terms_key: bytes = field(default=b"", repr=False)
+    _terms_cache: list[tuple[int, int, Array]] = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -112,9 +114,16 @@ class CompliantErrorModel(ErrorModel):
             out[:, j] += x[c] * basis
         return out
 
+    def _terms(self, q: Array) -> list[tuple[int, int, Array]]:
+        """:meth:`joint_terms` of the last joint array seen (the fits evaluate the same poses many times)."""
+        key = q.tobytes() + str(q.shape).encode()
+        if key != self._terms_key:
+            self._terms_cache, self._terms_key = self.joint_terms(q), key
+        return self._terms_cache
+
     def _evaluate(self, x: Array, obs: Observations, jacobian: bool, joints: bool = True) -> tuple[Array, Array]:
         x = np.asarray(x, dtype=float)
-        terms = self.joint_terms(obs.q)
+        terms = self._terms(np.asarray(obs.q, dtype=float))
         delta = np.zeros_like(obs.q)
         for c, j, basis in terms:
             delta[:, j] += x[c] * basis

@@ -583,7 +583,8 @@ def calibrate(
                 f"{obs.n_poses} poses identify only {ident.rank} of the {needed} identifiable parameters; "
                 f"measure at least {max(min_poses, 2 * min_poses)} well-spread poses"
             )
-        _check_motion(model, before.x, obs, opts)
+        if not reuse:  # a reused before fit passed this check in the level it came from
+            _check_motion(model, before.x, obs, opts)
     if ident.condition > opts.condition_warning:
         warnings.append(
             f"condition number {ident.condition:.3g}: the poses are poorly spread, some parameters are weakly "
