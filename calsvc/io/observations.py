@@ -177,6 +177,7 @@ def _rows(path: Path, head: list[str], rows: list[list[str]], numeric: list[str]
     """(pose ids, marker names, the ``numeric`` columns as an (R, len(numeric)) array) of the data rows;
     each bad field is an InputError naming its line and column."""
     idx = {c: head.index(c) for c in head}
+    cols = [idx[c] for c in numeric]
     pose_ids: list[int] = []
     names: list[str] = []
     values: list[list[float]] = []
@@ -196,16 +197,19 @@ def _rows(path: Path, head: list[str], rows: list[list[str]], numeric: list[str]
         if markers is not None and marker not in markers:
             raise InputError(f"{path}:{lineno}: marker '{marker}' is not in the model ({', '.join(markers)})")
         names.append(marker)
-        vals = []
-        for col in numeric:
-            raw = row[idx[col]].strip()
-            try:
-                v = float(raw)
-            except ValueError:
-                raise InputError(f"{path}:{lineno}: column '{col}' is '{raw}', not a number") from None
-            if not math.isfinite(v):
-                raise InputError(f"{path}:{lineno}: column '{col}' is {raw}; every value must be finite")
-            vals.append(v)
+        try:
+            vals = [float(row[i]) for i in cols]  # float() ignores surrounding blanks
+        except ValueError:
+            vals = []
+        if len(vals) != len(cols) or not all(map(math.isfinite, vals)):
+            for col in numeric:  # name the first bad field
+                raw = row[idx[col]].strip()
+                try:
+                    v = float(raw)
+                except ValueError:
+                    raise InputError(f"{path}:{lineno}: column '{col}' is '{raw}', not a number") from None
+                if not math.isfinite(v):
+                    raise InputError(f"{path}:{lineno}: column '{col}' is {raw}; every value must be finite")
         values.append(vals)
     if not values:
         raise InputError(f"{path}: no {what} after the header")
