@@ -419,10 +419,12 @@ def _far(values: Array, factor: float) -> np.ndarray:
     return far
 
 
-def _flag_outliers(model: ErrorModel, x: Array, obs: Observations, opts: IdentifyOptions) -> np.ndarray:
+def _flag_outliers(model: ErrorModel, x: Array, obs: Observations, opts: IdentifyOptions,
+                   errors: tuple[Array, Array | None] | None = None) -> np.ndarray:
     """Rows of the poses where any marker is far beyond the typical error (median + robust sigma):
-    a pose with one bad marker is flagged whole (its joint reading or its timing is suspect)."""
-    e, angle = _row_errors(model, x, obs)
+    a pose with one bad marker is flagged whole (its joint reading or its timing is suspect).
+    ``errors``: :func:`_row_errors` at ``x``, if known."""
+    e, angle = _row_errors(model, x, obs) if errors is None else errors
     rows = _far(e, opts.outlier_sigma)
     if angle is not None:
         rows |= _far(angle, opts.outlier_sigma)
@@ -560,13 +562,15 @@ def calibrate(
     frame_names = tuple(model.names[i] for i in frame_candidates)
     reuse = warm is not None and warm.before_candidates == frame_names and _same_start(warm.model, model)
     frame_kept: list[int] = []
+    before_shared: dict[bytes, tuple[Array, Array]] = {}  # the frame probe's evaluation at x0, for the before fit
     if frame_candidates and not reuse:
-        frame_probe = _Problem(model, obs, frame_candidates, x0, opts)
+        frame_probe = _Problem(model, obs, frame_candidates, x0, opts, before_shared)
         local = analyse(frame_probe.jacobian(x0[frame_candidates]), [model.names[i] for i in frame_candidates],
                         opts.tol)
         frame_kept = [frame_candidates[i] for i in local.kept]
         del frame_probe  # its Jacobian copies
-    before = _before_fit(model, obs, frame_kept, x0, opts, warm if reuse else None)
+    before = _before_fit(model, obs, frame_kept, x0, opts, warm if reuse else None, before_shared)
+    del before_shared
     prior_sigma = _prior_sigma(model, opts.priors)
     x_struct = _structure_point(model, before.x, prior_sigma)
     shared: dict[bytes, tuple[Array, Array]] = {}
@@ -603,7 +607,17 @@ def calibrate(
     x = after.x
     plain = replace(opts, loss="linear")
     # Outliers, per pose: flag, fit again without them (plain loss), until no new pose is flagged.
-    outliers = _flag_outliers(model, x, obs, opts)
+    # Per-row errors by (parameters, rows): the outlier screen and the statistics ask for the same ones.
+    # The entry holds its rows, so no other object can take their id while it is kept.
+    row_errors: dict[tuple[bytes, int], tuple[Observations, tuple[Array, Array | None]]] = {}
+
+    def errors_at(at: Array, data: Observations) -> tuple[Array, Array | None]:
+        key = (at.tobytes(), id(data))
+        if key not in row_errors:
+            row_errors[key] = (data, _row_errors(model, at, data))
+        return row_errors[key][1]
+
+    outliers = _flag_outliers(model, x, obs, opts, errors_at(x, obs))
     rejected = np.zeros(obs.rows, dtype=bool)
     fit_set = obs
     for _ in range(3 if opts.refit_without_outliers else 0):
@@ -621,7 +635,7 @@ def calibrate(
         after_problem = _Problem(model, fit_set, active, x, plain, prior_sigma=prior_sigma)
         after = _solve(after_problem, plain)
         x = after.x
-        outliers = _flag_outliers(model, x, obs, opts)
+        outliers = _flag_outliers(model, x, obs, opts, errors_at(x, obs))
     if opts.refit_without_outliers:
         outliers = rejected
     # Noise: the residuals' sigma weighs the data against the priors (a few fixed-point steps).
@@ -690,7 +704,7 @@ def calibrate(
     # Statistics, on the poses not flagged as outliers (validation screened the same way).
     val_outliers = np.zeros(0, dtype=bool)
     if validation is not None:
-        val_outliers = _flag_outliers(model, x, validation, opts)
+        val_outliers = _flag_outliers(model, x, validation, opts, errors_at(x, validation))
         if len(distinct(validation.pose[val_outliers])) > opts.max_outlier_fraction * validation.n_poses:
             warnings.append(f"{len(distinct(validation.pose[val_outliers]))} of {validation.n_poses} validation "
                             "poses disagree with the calibrated model: too many to be outliers, all kept")
@@ -702,8 +716,8 @@ def calibrate(
         {"validation": (validation, val_outliers)} if validation is not None else {})
     for label, (data, mask) in sets.items():
         data = data.subset(~mask) if np.any(mask) else data
-        e_before, a_before = _row_errors(model, before.x, data)
-        e_after, a_after = _row_errors(model, x, data)
+        e_before, a_before = errors_at(before.x, data)
+        e_after, a_after = errors_at(x, data)
         statistics[label] = {"before": error_stats(e_before), "after": error_stats(e_after)}
         if a_before is not None and a_after is not None:
             orientation[label] = {"before": error_stats(a_before), "after": error_stats(a_after)}
@@ -751,10 +765,10 @@ def _by_name(model: ErrorModel, x: Array, names: list[str], values: Array) -> Ar
 
 
 def _before_fit(model: ErrorModel, obs: Observations, frame_kept: list[int], x0: Array, opts: IdentifyOptions,
-                warm: CalibrationResult | None) -> Fit:
+                warm: CalibrationResult | None, shared: dict[bytes, tuple[Array, Array]] | None = None) -> Fit:
     """Base and markers fitted with the nominal kinematics (taken over from ``warm`` when given)."""
     if warm is None:
-        return _solve(_Problem(model, obs, frame_kept, x0, opts), opts)
+        return _solve(_Problem(model, obs, frame_kept, x0, opts, shared), opts)
     names = [n for n in warm.model.names if n.startswith(("base.", "marker."))]
     index = {n: i for i, n in enumerate(warm.model.names)}
     x = _by_name(model, x0, names, warm.x_before[[index[n] for n in names]])
