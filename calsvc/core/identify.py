@@ -318,12 +318,15 @@ class _Problem:
                 self.shared[xkey] = self.model.residuals_and_jacobian(x, self.obs, self.angular, joints=self.joints)
             r, j = self.shared[xkey]
             self._r = self._with_prior(r * self.weights, z)
-            jac = j[:, self.active]  # a copy, weighted in place
-            jac *= self.weights[:, None]
-            if self.prior_rows.size:
-                rows = np.zeros((self.prior_rows.size, len(self.active)))
-                rows[np.arange(self.prior_rows.size), self.prior_rows] = self.prior_w[self.prior_rows]
-                jac = np.vstack([jac, rows])
+            # The active columns, weighted, then the prior rows: one array, written in place.
+            p = self.prior_rows.size
+            jac: Array = np.empty((self.n_data + p, len(self.active)))
+            data = jac[: self.n_data]
+            np.take(j, self.active, axis=1, out=data)
+            data *= self.weights[:, None]
+            if p:
+                jac[self.n_data :] = 0.0
+                jac[self.n_data + np.arange(p), self.prior_rows] = self.prior_w[self.prior_rows]
             self._j = jac
             self._key = self._rkey = key
         return self._j
