@@ -31,12 +31,16 @@ def pinocchio_gravity(chain: SerialChain, urdf: str, q: np.ndarray, payload: flo
         placement = frame.placement * pin.SE3(np.eye(3), np.asarray(payload_com, dtype=float))
         model.appendBodyToJoint(frame.parentJoint, pin.Inertia.FromSphere(payload, 0.05), placement)
     data = model.createData()
-    index = [model.joints[model.getJointId(j.name)].idx_q for j in chain.joints]
+    joints = [model.joints[model.getJointId(j.name)] for j in chain.joints]
     out = np.empty_like(q)
     full = pin.neutral(model)
     for i, row in enumerate(q):
-        full[index] = row
-        out[i] = pin.computeGeneralizedGravity(model, data, full)[index]
+        for joint, value in zip(joints, row, strict=True):
+            if joint.nq == 2:  # a continuous joint: (cos, sin) in the configuration
+                full[joint.idx_q : joint.idx_q + 2] = np.cos(value), np.sin(value)
+            else:
+                full[joint.idx_q] = value
+        out[i] = pin.computeGeneralizedGravity(model, data, full)[[j.idx_v for j in joints]]
     return out
 
 
@@ -115,6 +119,11 @@ def test_a_tree_with_fixed_links_a_branch_a_prismatic_and_an_unaligned_axis_matc
         ours = GravityTorques(chain, urdf=BRANCHED, payload=payload, payload_com=(0.02, 0.0, 0.05))(q)
         ref = pinocchio_gravity(chain, BRANCHED, q, payload, (0.02, 0.0, 0.05))
         np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    # A continuous joint (pinocchio: a unit-circle pair in the configuration) is a revolute one here.
+    continuous = BRANCHED.replace('<joint name="j4" type="revolute">', '<joint name="j4" type="continuous">')
+    assert continuous != BRANCHED
+    ours = GravityTorques(chain, urdf=continuous, payload=3.0)(q)
+    np.testing.assert_allclose(ours, pinocchio_gravity(chain, continuous, q, 3.0), rtol=0, atol=1e-9 * np.abs(ours).max())
 
 
 def test_gravity_errors_name_the_joint_or_frame() -> None:
