@@ -37,8 +37,9 @@ Targets CSV, one target per row:
   id              optional target name, copied to the output
   q1..qN          optional joint seed per target (or columns named by the robot's joint names):
                   the configuration to stay in, radians (prismatic: metres), or --units deg.
-                  Without seeds the solver picks a configuration (from the middle of the joint
-                  ranges first) and says so.
+                  Without seeds the solver picks a configuration and says so: for poses on an
+                  arm with a spherical wrist the closed-form one nearest the middle of the
+                  joint ranges, else starting from that middle.
 Output CSV: id,q1..qN,x,y,z[,qx,qy,qz,qw],residual,converged (metres, radians).
 The predicted accuracy printed is the identified model's own error on its validation poses
 (report.json), not just the IK residual.
@@ -97,11 +98,13 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
         raise InputError(f"{path}:1: missing column(s) {','.join(missing)}; need {','.join(required)}")
     body: list[list[str]] = []
     linenos: list[int] = []
+    width = len(head)
     for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
+        # (A row of the right width with a first field is not blank: the common case, checked first.)
+        if not (len(row) == width and row[0].strip()) and (not row or all(not c.strip() for c in row)):
             continue
-        if len(row) != len(head):
-            raise InputError(f"{path}:{lineno}: {len(row)} fields, the header has {len(head)}")
+        if len(row) != width:
+            raise InputError(f"{path}:{lineno}: {len(row)} fields, the header has {width}")
         body.append(row)
         linenos.append(lineno)
     if not body:
@@ -293,8 +296,10 @@ def run_compensate(args: argparse.Namespace) -> int:
     notes: list[str] = []
     if not seeded:
         mid = np.degrees(0.5 * (np.maximum(start.lower, -np.pi) + np.minimum(start.upper, np.pi)))
-        notes.append("no seed columns (q1..qN or the joint names): the solver picks the configuration, starting "
-                     f"from the middle of the joint ranges (q = {', '.join(f'{v:.0f}' for v in mid)} deg)"
+        how = ("of the nominal arm's closed-form solutions, the one nearest the middle of the joint ranges"
+               if result.closed_form else "starting from the middle of the joint ranges")
+        notes.append(f"no seed columns (q1..qN or the joint names): the solver picks the configuration, {how} "
+                     f"(q = {', '.join(f'{v:.0f}' for v in mid)} deg)"
                      + (f"; {other} targets were reached only from another start configuration, so the "
                         "configuration may change between targets" if other else "")
                      + ": give seed columns to choose it")

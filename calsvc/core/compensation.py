@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calsvc.core import ik, se3
+from calsvc.core import closedform, ik, se3
 from calsvc.core.chain import SerialChain
 from calsvc.core.se3 import Array
 
@@ -100,8 +100,12 @@ class Compensated:
     """(P,) predicted position error (m) at the desired targets after compensation."""
     converged: np.ndarray
     seed_index: np.ndarray | None = None
-    """(P,) which start each IK answer came from: 0 is the target's own seed (or the first shared
-    start configuration); higher values are other start configurations, then nearest solved targets."""
+    """(P,) which start each IK answer came from: 0 is the target's own seed (or, unseeded, the
+    closed-form start or the first shared start configuration); higher values are other start
+    configurations, then nearest solved targets."""
+    closed_form: bool = False
+    """Unseeded pose targets started from the closed-form solution nearest the middle of the joint
+    ranges, then from the other ones (:func:`closed_form_starts`)."""
 
 
 def to_base(model: CompensationModel, targets: Array, frame: str = "base") -> Array:
@@ -130,11 +134,48 @@ def _seeds(chain: SerialChain, seeds: Array | None, n: int) -> tuple[Array | Non
     return None, np.vstack([arr, spread])
 
 
-def _solve(kin: ik.Kinematics, chain: SerialChain, targets: Array, own: Array | None, shared: Array
-           ) -> ik.BatchIKResult:
+def closed_form_starts(chain: SerialChain, tool: Array, targets: Array, lower: Array, upper: Array
+                       ) -> Array | None:
+    """Start joints (P, 8, N) for tool poses (P, 4, 4): the closed-form solutions of ``chain``
+    with ``tool`` (:mod:`calsvc.core.closedform`: an arm with a spherical wrist) within the
+    limits, the one nearest the middle of the joint ranges (the first shared start) first, NaN
+    rows after the last; where none is inside, first the nearest within :data:`START_MARGIN`,
+    clipped, else that middle. None for position targets or a chain of another structure."""
+    structure = closedform.arm(chain, tool) if targets.ndim == 3 else None
+    if structure is None:
+        return None
+    ref = ik.spread_seeds(lower, upper, 1)[0]
+    solved = closedform.solutions(structure, targets, slack=START_SLACK)
+    starts = closedform.ordered_within(solved, ref, lower, upper)
+    none = ~np.all(np.isfinite(starts[:, 0]), axis=1)
+    # Where none is inside, the ideal arm's solution may be just outside a limit while the real
+    # arm's is inside: taken within a margin and clipped, it is still the start nearest that one.
+    if none.any():
+        near, near_ok = closedform.nearest_within(solved[none], ref, lower - START_MARGIN, upper + START_MARGIN)
+        starts[none, 0] = np.where(near_ok[:, None], np.clip(near, lower, upper), ref)
+    return starts
+
+
+START_SLACK = 0.01
+"""How far beyond the ideal arm's reach (a fraction of it) a target still gets its stretched arm
+as the start (the real arm reaches a little further or less far)."""
+
+SEED_RADIUS = 0.5
+"""rad: a seeded pose target starts from the closed-form solution nearest its seed when that is
+this close to the seed on every joint (the seed's configuration), else from the seed."""
+
+START_MARGIN = 0.05
+"""rad: how far outside a limit an ideal arm's solution may be and still give the start (a
+calibrated arm is within about a hundredth of a radian of its ideal one)."""
+
+
+def _solve(kin: ik.Kinematics, chain: SerialChain, targets: Array, own: Array | None, shared: Array,
+           near: bool = False) -> ik.BatchIKResult:
     if targets.ndim == 2:
-        return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, tol=1e-9)
-    return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, tol=1e-9, rot_tol=1e-9)
+        return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, own_is_near=near,
+                                   tol=1e-9)
+    return ik.solve_multistart(kin, targets, shared, chain.lower, chain.upper, own=own, own_is_near=near,
+                               tol=1e-9, rot_tol=1e-9)
 
 
 def _position(t: Array) -> Array:
@@ -153,13 +194,34 @@ def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | No
     t = np.asarray(targets, dtype=float)
     n = t.shape[0]
     own, shared = _seeds(model.calibrated, seeds, n)
-    res = _solve(model.real_kinematics(), model.calibrated, t, own, shared)
+    # The nominal arm's closed form is a few steps from the calibrated one's solution.
+    lower, upper = model.calibrated.lower, model.calibrated.upper
+    closed: Array | None = None
+    if own is None:
+        own = closed = closed_form_starts(model.nominal, model.tool, t, lower, upper)
+    else:
+        own = seed_starts(model.nominal, model.tool, t, own, lower, upper)
+    res = _solve(model.real_kinematics(), model.calibrated, t, own, shared, near=closed is not None)
     q = model.commands_for(res.q)
     reached = model.real_tools(q)
     residual = np.linalg.norm(reached[:, :3, 3] - _position(t), axis=1)
     # The command for a deflecting joint differs from the IK solution: it too must be in range.
     ok = res.converged & model.calibrated.within_limits(q)
-    return Compensated(q, t, residual, ok, res.seed_index)
+    return Compensated(q, t, residual, ok, res.seed_index, closed is not None)
+
+
+def seed_starts(chain: SerialChain, tool: Array, targets: Array, seeds: Array, lower: Array, upper: Array) -> Array:
+    """Per target (P, N): the closed-form solution of ``chain`` with ``tool`` in the seed's branch
+    where it is the seed's configuration (within :data:`SEED_RADIUS` of it on every joint, inside
+    the limits), else the seed; the seeds for position targets or a chain of another structure."""
+    structure = closedform.arm(chain, tool) if targets.ndim == 3 else None
+    if structure is None:
+        return seeds
+    near = closedform.solution_near(structure, targets, seeds, slack=START_SLACK)
+    start, inside = closedform.nearest_within(near[:, None, :], seeds, lower, upper)
+    close = inside & np.all(np.abs(start - seeds) < SEED_RADIUS, axis=1)
+    result: Array = np.where(close[:, None], start, seeds)
+    return result
 
 
 def filtered_targets(
@@ -174,9 +236,15 @@ def filtered_targets(
     d = np.asarray(desired, dtype=float)
     n = d.shape[0]
     own, shared = _seeds(model.nominal, seeds, n)
+    closed: Array | None = None
+    if own is None:
+        own = closed = closed_form_starts(model.nominal, model.controller_tool, d, model.nominal.lower,
+                                          model.nominal.upper)
+    else:
+        own = seed_starts(model.nominal, model.controller_tool, d, own, model.nominal.lower, model.nominal.upper)
     nominal_kin = ik.chain_kinematics(model.nominal, model.controller_tool)
     sent = d.copy()
-    first = _solve(nominal_kin, model.nominal, sent, own, shared)
+    first = _solve(nominal_kin, model.nominal, sent, own, shared, near=closed is not None)
     q, seed_index = first.q, first.seed_index
     active = np.arange(n)
     for _ in range(iterations):
@@ -205,7 +273,7 @@ def filtered_targets(
     q = final.q
     residual = np.linalg.norm(model.real_tools(q)[:, :3, 3] - _position(d), axis=1)
     ok = residual < max(tol, 1e-6)
-    return Compensated(q, sent, residual, ok, seed_index)
+    return Compensated(q, sent, residual, ok, seed_index, closed is not None)
 
 
 def apply_region_offsets(targets: Array, offsets: Array) -> Array:
