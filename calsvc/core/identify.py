@@ -322,7 +322,7 @@ class _Problem:
             p = self.prior_rows.size
             jac: Array = np.empty((self.n_data + p, len(self.active)))
             data = jac[: self.n_data]
-            np.take(j, self.active, axis=1, out=data)
+            data[...] = np.take(j, self.active, axis=1)  # take's own out= path is ten times slower
             data *= self.weights[:, None]
             if p:
                 jac[self.n_data :] = 0.0
