@@ -182,3 +182,35 @@ def test_the_status_line_shows_on_a_terminal_only_and_is_erased() -> None:
     with status_line("quiet", quiet=True, stream=term):
         pass
     assert "quiet" not in term.getvalue()
+
+
+PAGE_FAULT_PROBE = """
+import contextlib, io, resource, sys
+from calsvc.cli.main import keep_freed_memory, main
+kept = keep_freed_memory() if sys.argv[1] == "keep" else None
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+with contextlib.redirect_stdout(io.StringIO()):
+    main(["identify", "--robot", "irb2000", "--observations", sys.argv[2], "--sigma", "2e-5", "--out", sys.argv[3],
+          "--json"])
+print(kept, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_a_batch_process_keeps_freed_memory_instead_of_faulting_it_in_again(tmp_path: Path) -> None:
+    """Counted page faults, not time: with the heap pad, identify's megabyte-sized temporaries reuse
+    the pages freed before them; without it glibc returns them and each new one faults its pages in."""
+    from calsvc import robots
+    from calsvc.io.observations import write_csv
+    from tests.simdata import Truth
+
+    write_csv(tmp_path / "cal.csv", Truth(robots.load("irb2000"), seed=6).observe(1000, sigma=20e-6))
+    root = Path(__file__).resolve().parents[1]
+    out = {}
+    for mode in ("keep", "default"):
+        proc = subprocess.run([sys.executable, "-c", PAGE_FAULT_PROBE, mode, str(tmp_path / "cal.csv"),
+                               str(tmp_path / mode)], capture_output=True, text=True, check=True, cwd=root)
+        kept, faults = proc.stdout.split()
+        out[mode] = (kept, int(faults))
+    if out["keep"][0] != "True":
+        pytest.skip("no glibc mallopt here: nothing to keep")
+    assert out["keep"][1] < 0.6 * out["default"][1], out  # measured: 6,450 against 17,860

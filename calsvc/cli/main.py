@@ -208,8 +208,31 @@ def _one_blas_thread(argv: Sequence[str] | None) -> None:
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
+HEAP_PAD = 64 << 20
+"""Bytes of freed memory a batch command's process keeps at the top of its heap (glibc ``M_TOP_PAD``)."""
+
+
+def keep_freed_memory(pad: int = HEAP_PAD) -> bool:
+    """Ask glibc to keep ``pad`` bytes of freed memory at the top of the heap instead of returning it.
+
+    By default glibc gives freed heap memory back to the kernel at once, so each of the fits'
+    Jacobian-sized temporaries (a megabyte or two, hundreds per ``identify``) faults its pages in
+    again: about a quarter of the fitting time. A batch command that is the whole process keeps
+    them instead (its resident size grows by at most ``pad``). False where the C library has no
+    ``mallopt`` (not glibc): nothing is changed."""
+    try:
+        import ctypes
+
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(-2, pad))  # -2: M_TOP_PAD
+
+
 def _main(argv: Sequence[str] | None) -> int:
     _one_blas_thread(argv)
+    if argv is None and _chosen(sys.argv[1:]) in QUICK_EXIT_COMMANDS:
+        keep_freed_memory()
     from calsvc.io.observations import InputError
 
     parser = build_parser(argv)
