@@ -186,7 +186,8 @@ def test_the_status_line_shows_on_a_terminal_only_and_is_erased() -> None:
 
 PAGE_FAULT_PROBE = """
 import contextlib, io, resource, sys
-from calsvc.cli.main import keep_freed_memory, main
+from calsvc.cli.batch import keep_freed_memory
+from calsvc.cli.main import main
 kept = keep_freed_memory() if sys.argv[1] == "keep" else None
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 with contextlib.redirect_stdout(io.StringIO()):

@@ -19,6 +19,7 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 from calsvc import __version__
+from calsvc.cli import batch
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "identify": ("calsvc.cli.identify", "identify a calibrated model from an observation CSV"),
@@ -164,75 +165,19 @@ def build_parser(argv: Sequence[str] | None = None, everything: bool = False) ->
     return parser
 
 
-SINGLE_BLAS_COMMANDS = frozenset({"identify", "sphere-fit"})
-"""Commands whose numerics run with one BLAS thread anyway (:func:`calsvc.core.threads.single_blas_thread`):
-OpenBLAS is told so before numpy loads it, which spares it starting a thread pool (about 0.05 s
-of the command's start-up on this 2-core machine). A user's own ``OPENBLAS_NUM_THREADS`` wins."""
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         code = _main(argv)
     except KeyboardInterrupt:  # Ctrl-C at any moment, even while the commands are being imported
         print("calsvc: interrupted", file=sys.stderr)
         return 130
-    if argv is None and _chosen(sys.argv[1:]) in QUICK_EXIT_COMMANDS:
-        _exit_now(code)
+    if argv is None and _chosen(sys.argv[1:]) in batch.COMMANDS:
+        batch.finish(code)  # a batch command as the process: no interpreter teardown (calsvc.cli.batch)
     return code
 
 
-QUICK_EXIT_COMMANDS = SINGLE_BLAS_COMMANDS
-"""Batch commands run as the process itself (``argv`` from the command line) end with
-:func:`os._exit` once their output is flushed: tearing down the interpreter (every module, numpy's
-arrays) costs 0.04 s and does nothing for them -- their files are written and closed, no thread
-or atexit handler of theirs is left. Called with an ``argv`` (tests, other Python code), main returns."""
-
-
-def _exit_now(code: int) -> None:
-    import os
-
-    try:
-        sys.stdout.flush()
-        sys.stderr.flush()
-    except BrokenPipeError:  # the reader went away (`| head`), as _main reports it
-        os._exit(141)
-    if "logging" in sys.modules:
-        sys.modules["logging"].shutdown()
-    os._exit(code)
-
-
-def _one_blas_thread(argv: Sequence[str] | None) -> None:
-    import os
-
-    if _chosen(sys.argv[1:] if argv is None else argv) in SINGLE_BLAS_COMMANDS and "numpy" not in sys.modules:
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-
-HEAP_PAD = 64 << 20
-"""Bytes of freed memory a batch command's process keeps at the top of its heap (glibc ``M_TOP_PAD``)."""
-
-
-def keep_freed_memory(pad: int = HEAP_PAD) -> bool:
-    """Ask glibc to keep ``pad`` bytes of freed memory at the top of the heap instead of returning it.
-
-    By default glibc gives freed heap memory back to the kernel at once, so each of the fits'
-    Jacobian-sized temporaries (a megabyte or two, hundreds per ``identify``) faults its pages in
-    again: about a quarter of the fitting time. A batch command that is the whole process keeps
-    them instead (its resident size grows by at most ``pad``). False where the C library has no
-    ``mallopt`` (not glibc): nothing is changed."""
-    try:
-        import ctypes
-
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
-        return False
-    return bool(mallopt(-2, pad))  # -2: M_TOP_PAD
-
-
 def _main(argv: Sequence[str] | None) -> int:
-    _one_blas_thread(argv)
-    if argv is None and _chosen(sys.argv[1:]) in QUICK_EXIT_COMMANDS:
-        keep_freed_memory()
+    batch.prepare(_chosen(sys.argv[1:] if argv is None else argv), as_process=argv is None)
     from calsvc.io.observations import InputError
 
     parser = build_parser(argv)
