@@ -214,4 +214,4 @@ def test_a_batch_process_keeps_freed_memory_instead_of_faulting_it_in_again(tmp_
         out[mode] = (kept, int(faults))
     if out["keep"][0] != "True":
         pytest.skip("no glibc mallopt here: nothing to keep")
-    assert out["keep"][1] < 0.6 * out["default"][1], out  # measured: 6,450 against 17,860
+    assert out["keep"][1] < 0.6 * out["default"][1], out  # measured: 6,460 against 17,930

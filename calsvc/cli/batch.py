@@ -26,6 +26,11 @@ COMMANDS = frozenset({"identify", "sphere-fit"})
 HEAP_PAD = 64 << 20
 """Bytes of freed memory the process keeps at the top of its heap (glibc ``M_TOP_PAD``)."""
 
+HEAP_LIMIT = 32 << 20
+"""Allocations up to this size come from the heap, not from fresh ``mmap`` pages (glibc
+``M_MMAP_THRESHOLD``; 32 MB is the largest its own dynamic threshold reaches). Setting the pad
+turns that dynamic threshold off, so it is set explicitly."""
+
 
 def prepare(command: str | None, as_process: bool) -> None:
     """Before the command's modules (and numpy) are imported."""
@@ -37,17 +42,18 @@ def prepare(command: str | None, as_process: bool) -> None:
         keep_freed_memory()
 
 
-def keep_freed_memory(pad: int = HEAP_PAD) -> bool:
-    """Ask glibc to keep ``pad`` bytes of freed memory at the top of the heap instead of returning it
-    (a 1000-pose ``identify``: 6,450 page faults instead of 17,860, about 15 % less CPU, the same
-    peak resident size). False where the C library has no ``mallopt`` (not glibc): nothing changed."""
+def keep_freed_memory(pad: int = HEAP_PAD, limit: int = HEAP_LIMIT) -> bool:
+    """Ask glibc to serve allocations up to ``limit`` from the heap and to keep ``pad`` bytes of freed
+    memory at its top instead of returning it (a 1000-pose ``identify``: a third of the page faults,
+    about 20 % less CPU in the fits, the same peak resident size). False where the C library has no
+    ``mallopt`` (not glibc): nothing changed."""
     try:
         import ctypes
 
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):
         return False
-    return bool(mallopt(-2, pad))  # -2: M_TOP_PAD
+    return bool(mallopt(-2, pad)) and bool(mallopt(-3, limit))  # M_TOP_PAD, M_MMAP_THRESHOLD
 
 
 def finish(code: int) -> None:
