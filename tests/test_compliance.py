@@ -92,3 +92,21 @@ def test_compliance_identified_with_the_geometry() -> None:
         assert p.unit == COMPLIANCE_UNIT
         assert abs(p.value - c) < max(4 * p.std, 0.15 * c)
     assert "joint1.c" not in est  # no gravity torque about a vertical axis: not identifiable
+
+
+def test_the_structural_rank_cache_tells_compliant_models_apart_by_their_torques() -> None:
+    """With no payload the 1 kg links leave two compliance columns unseen (rank 47), a 30 kg payload
+    shows them (49): a rank cached for one must not be returned for the other (it once made a
+    zero-payload cyclic fit after a payload one refuse 50 good poses)."""
+    from calsvc.core.cyclic import CyclicErrorModel
+    from calsvc.core.identify import _RANK_CACHE, structural_rank
+
+    chain = robots.load("irb2000")
+    ranks = {}
+    for payload in (30.0, 0.0, 30.0):
+        model = CyclicErrorModel(chain, ["smr"], torques=GravityTorques(chain, payload=payload))
+        ranks.setdefault(payload, []).append(structural_rank(model, list(range(model.size)), 1e-6))
+    assert ranks == {30.0: [49, 49], 0.0: [47]}
+    _RANK_CACHE.clear()
+    model = CyclicErrorModel(chain, ["smr"], torques=GravityTorques(chain))
+    assert structural_rank(model, list(range(model.size)), 1e-6) == 47  # computed afresh: the same

@@ -106,6 +106,10 @@ class CompliantErrorModel(ErrorModel):
         tau = self.gravity(q)
         return [(c, j, tau[:, j]) for j, c in self.compliance_columns.items()]
 
+    def terms_key(self, q: Array) -> bytes:
+        return b"".join(np.array([c, j], dtype=float).tobytes() + np.asarray(basis, dtype=float).tobytes()
+                        for c, j, basis in self.joint_terms(q))
+
     def joint_error(self, x: Array, q: Array) -> Array:
         """Joint output minus command (P, N) at commanded joints q (P, N): every joint-output term."""
         q = np.atleast_2d(np.asarray(q, dtype=float))

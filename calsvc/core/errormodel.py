@@ -140,6 +140,12 @@ class ErrorModel:
                 out.append(kind)
         return out
 
+    def terms_key(self, q: Array) -> bytes:
+        """Bytes that identify the model's joint-output terms at joint values q (P, N): none for the
+        geometric model; a compliant one's gravity torques (:mod:`calsvc.core.compliance`). Part of
+        the cache key of :func:`calsvc.core.identify.structural_rank`."""
+        return b""
+
     # --- unpacking ----------------------------------------------------------------------------
     def joint_twist(self, x: Array, j: int) -> tuple[Array, float]:
         start = 6 + 6 * j

@@ -479,35 +479,38 @@ def structural_rank(
 ) -> int:
     """The rank a generous random pose set reaches: what the data should be able to identify.
 
-    Cached on everything it depends on (geometry, markers rounded to 0.1 mm, candidates, tolerance).
+    Cached on everything it depends on (geometry, markers rounded to 0.1 mm, candidates, tolerance,
+    and the model's joint-output terms at those poses: a compliant model's gravity torques).
     """
     at = np.zeros(model.size) if x is None else x
+    obs = _structural_observations(model, seed)
     parts = [np.concatenate([j.placement.ravel() for j in model.chain.joints]), model.chain.tip.ravel(),
              np.round(at[6 + 6 * model.chain.dof:], 4), np.array(candidates, dtype=float),
              np.array([tol, seed, float(model.full_pose)])]
-    key = b"".join(p.tobytes() for p in parts) + "\0".join([type(model).__name__, *model.markers]).encode()
+    key = (b"".join(p.tobytes() for p in parts) + "\0".join([type(model).__name__, *model.markers]).encode()
+           + model.terms_key(obs.q))
     if key in _RANK_CACHE:
         return _RANK_CACHE[key]
     if len(_RANK_CACHE) > 64:
         _RANK_CACHE.clear()
-    _RANK_CACHE[key] = rank = _structural_rank(model, candidates, tol, at, seed)
+    _, jac = model.residuals_and_jacobian(at, obs, 1.0 if model.full_pose else 0.0)
+    _RANK_CACHE[key] = rank = analyse(jac, model.names, tol, candidates).rank
     return rank
 
 
-def _structural_rank(model: ErrorModel, candidates: list[int], tol: float, at: Array, seed: int) -> int:
+def _structural_observations(model: ErrorModel, seed: int) -> Observations:
+    """4N + 6 random poses (seeded) over the joint ranges (within +-pi), every marker seen in each."""
     rng = np.random.default_rng(seed)
     lo, hi = model.chain.lower, model.chain.upper
     lo, hi = np.maximum(lo, -np.pi), np.minimum(hi, np.pi)
     n_pose = 4 * model.chain.dof + 6
     q = rng.uniform(lo, hi, (n_pose, model.chain.dof))
     markers = list(model.markers)
-    obs = Observations(
+    return Observations(
         pose=np.repeat(np.arange(n_pose), len(markers)), q=np.repeat(q, len(markers), axis=0),
         marker=tuple(markers * n_pose), position=np.zeros((n_pose * len(markers), 3)),
         quaternion=np.tile([0.0, 0, 0, 1], (n_pose * len(markers), 1)) if model.full_pose else None,
     )
-    _, jac = model.residuals_and_jacobian(at, obs, 1.0 if model.full_pose else 0.0)
-    return analyse(jac, model.names, tol, candidates).rank
 
 
 @single_blas_thread
