@@ -12,12 +12,14 @@ failure at run time.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from calsvc import __version__
+from calsvc.cli import batch
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "identify": ("calsvc.cli.identify", "identify a calibrated model from an observation CSV"),
@@ -68,6 +70,24 @@ def busy(message: str, quiet: bool = False) -> Any:
     if not console.is_terminal:
         return contextlib.nullcontext()
     return console.status(message)
+
+
+@contextlib.contextmanager
+def status_line(message: str, quiet: bool = False, stream: Any = None) -> Iterator[None]:
+    """A one-line status on stderr for a step of a second or so, erased when it ends; nothing when
+    quiet or without a terminal. Plain text: no rich import (its spinner costs a short command
+    more than the step it decorates)."""
+    out = sys.stderr if stream is None else stream
+    show = not quiet and out.isatty()
+    if show:
+        out.write(f"{message} ...")
+        out.flush()
+    try:
+        yield
+    finally:
+        if show:
+            out.write("\r\033[K")
+            out.flush()
 
 
 class UsageError(Exception):
@@ -147,13 +167,17 @@ def build_parser(argv: Sequence[str] | None = None, everything: bool = False) ->
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:
-        return _main(argv)
+        code = _main(argv)
     except KeyboardInterrupt:  # Ctrl-C at any moment, even while the commands are being imported
         print("calsvc: interrupted", file=sys.stderr)
         return 130
+    if argv is None and _chosen(sys.argv[1:]) in batch.COMMANDS:
+        batch.finish(code)  # a batch command as the process: no interpreter teardown (calsvc.cli.batch)
+    return code
 
 
 def _main(argv: Sequence[str] | None) -> int:
+    batch.prepare(_chosen(sys.argv[1:] if argv is None else argv), as_process=argv is None)
     from calsvc.io.observations import InputError
 
     parser = build_parser(argv)

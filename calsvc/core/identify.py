@@ -34,10 +34,10 @@ from calsvc.core.chain import SerialChain
 from calsvc.core.errormodel import ErrorModel
 from calsvc.core.frames import register
 from calsvc.core.identifiability import Identifiability, analyse
-from calsvc.core.observations import Observations
+from calsvc.core.observations import Observations, distinct
 from calsvc.core.priors import DEFAULT_GROUPS, Priors
 from calsvc.core.se3 import Array
-from calsvc.core.stats import ErrorStats, error_stats, position_errors, robust_sigma
+from calsvc.core.stats import ErrorStats, error_stats, median, position_errors, robust_sigma
 from calsvc.core.threads import single_blas_thread
 
 
@@ -234,7 +234,7 @@ class CalibrationResult:
 def _pose_ids(mask: np.ndarray, pose: np.ndarray) -> list[int]:
     if mask.size == 0 or mask.size != pose.size:
         return []
-    return [int(p) for p in np.unique(pose[mask])]
+    return [int(p) for p in distinct(pose[mask])]
 
 
 def _pose_dict(t: Array) -> dict[str, list[float]]:
@@ -255,15 +255,19 @@ class _Problem:
 
     def __init__(self, model: ErrorModel, obs: Observations, active: list[int], x0: Array,
                  options: IdentifyOptions, shared: dict[bytes, tuple[Array, Array]] | None = None,
-                 prior_sigma: Array | None = None, noise: tuple[float, float] = (1.0, 1.0)) -> None:
+                 prior_sigma: Array | None = None, noise: tuple[float, float] = (1.0, 1.0),
+                 needed: list[int] | None = None) -> None:
         self.model, self.obs, self.active, self.x0 = model, obs, active, x0
         # Full-parameter evaluations shared between the problems of one calibration (the
         # identifiability probe and the fit start at the same point).
         self.shared = {} if shared is None else shared
-        self.joints = any(not model.names[i].startswith(("base.", "marker.")) for i in active)
+        # The joint columns are evaluated only when a parameter that is used (``needed``, default
+        # the active ones) is a joint's: base and marker fits leave them zero.
+        self.joints = any(not model.names[i].startswith(("base.", "marker.")) for i in
+                          (active if needed is None else needed))
         sigma = obs.sigma if obs.sigma is not None else np.full(obs.rows, options.default_sigma)
         sigma = np.where(np.isfinite(sigma) & (sigma > 0), sigma, options.default_sigma)
-        self.stated_sigma = float(np.median(sigma)) if sigma.size else options.default_sigma
+        self.stated_sigma = median(sigma) if sigma.size else options.default_sigma
         if obs.full_pose:
             w = np.column_stack([np.repeat(1.0 / sigma[:, None], 3, 1), np.full((obs.rows, 3),
                                  1.0 / options.angular_sigma)])
@@ -314,12 +318,15 @@ class _Problem:
                 self.shared[xkey] = self.model.residuals_and_jacobian(x, self.obs, self.angular, joints=self.joints)
             r, j = self.shared[xkey]
             self._r = self._with_prior(r * self.weights, z)
-            jac = j[:, self.active]  # a copy, weighted in place
-            jac *= self.weights[:, None]
-            if self.prior_rows.size:
-                rows = np.zeros((self.prior_rows.size, len(self.active)))
-                rows[np.arange(self.prior_rows.size), self.prior_rows] = self.prior_w[self.prior_rows]
-                jac = np.vstack([jac, rows])
+            # The active columns, weighted, then the prior rows: one array, written in place.
+            p = self.prior_rows.size
+            jac: Array = np.empty((self.n_data + p, len(self.active)))
+            data = jac[: self.n_data]
+            data[...] = np.take(j, self.active, axis=1)  # take's own out= path is ten times slower
+            data *= self.weights[:, None]
+            if p:
+                jac[self.n_data :] = 0.0
+                jac[self.n_data + np.arange(p), self.prior_rows] = self.prior_w[self.prior_rows]
             self._j = jac
             self._key = self._rkey = key
         return self._j
@@ -355,7 +362,10 @@ def _levenberg_marquardt(problem: _Problem, z: Array, max_iterations: int) -> Fi
     jac = problem.jacobian(z)  # first: it evaluates the residuals too, which residuals() then reuses
     r = problem.residuals(z)
     cost = float(r @ r)
-    lam, nu = 1e-4, 2.0
+    # Start nearly Gauss-Newton: the fits start close (registration, warm starts) and the scaled
+    # normal matrix's weak directions (prior-held parameters, eigenvalues well below 1e-4) would be
+    # damped into many small steps by a larger start (the cyclic level took 7 iterations, now 3).
+    lam, nu = 1e-8, 2.0
     for iteration in range(1, max_iterations + 1):
         scale = np.linalg.norm(jac, axis=0)
         scale = np.where(scale > 0, scale, 1.0)
@@ -407,19 +417,21 @@ def _row_errors(model: ErrorModel, x: Array, obs: Observations) -> tuple[Array, 
 
 
 def _far(values: Array, factor: float) -> np.ndarray:
-    spread = robust_sigma(values) + float(np.median(values))
+    spread = robust_sigma(values) + median(values)
     far: np.ndarray = values > factor * max(spread, 1e-12)
     return far
 
 
-def _flag_outliers(model: ErrorModel, x: Array, obs: Observations, opts: IdentifyOptions) -> np.ndarray:
+def _flag_outliers(model: ErrorModel, x: Array, obs: Observations, opts: IdentifyOptions,
+                   errors: tuple[Array, Array | None] | None = None) -> np.ndarray:
     """Rows of the poses where any marker is far beyond the typical error (median + robust sigma):
-    a pose with one bad marker is flagged whole (its joint reading or its timing is suspect)."""
-    e, angle = _row_errors(model, x, obs)
+    a pose with one bad marker is flagged whole (its joint reading or its timing is suspect).
+    ``errors``: :func:`_row_errors` at ``x``, if known."""
+    e, angle = _row_errors(model, x, obs) if errors is None else errors
     rows = _far(e, opts.outlier_sigma)
     if angle is not None:
         rows |= _far(angle, opts.outlier_sigma)
-    flagged: np.ndarray = np.isin(obs.pose, np.unique(obs.pose[rows]))
+    flagged: np.ndarray = np.isin(obs.pose, distinct(obs.pose[rows]))
     return flagged
 
 
@@ -467,35 +479,38 @@ def structural_rank(
 ) -> int:
     """The rank a generous random pose set reaches: what the data should be able to identify.
 
-    Cached on everything it depends on (geometry, markers rounded to 0.1 mm, candidates, tolerance).
+    Cached on everything it depends on (geometry, markers rounded to 0.1 mm, candidates, tolerance,
+    and the model's joint-output terms at those poses: a compliant model's gravity torques).
     """
     at = np.zeros(model.size) if x is None else x
+    obs = _structural_observations(model, seed)
     parts = [np.concatenate([j.placement.ravel() for j in model.chain.joints]), model.chain.tip.ravel(),
              np.round(at[6 + 6 * model.chain.dof:], 4), np.array(candidates, dtype=float),
              np.array([tol, seed, float(model.full_pose)])]
-    key = b"".join(p.tobytes() for p in parts) + "\0".join([type(model).__name__, *model.markers]).encode()
+    key = (b"".join(p.tobytes() for p in parts) + "\0".join([type(model).__name__, *model.markers]).encode()
+           + model.terms_key(obs.q))
     if key in _RANK_CACHE:
         return _RANK_CACHE[key]
     if len(_RANK_CACHE) > 64:
         _RANK_CACHE.clear()
-    _RANK_CACHE[key] = rank = _structural_rank(model, candidates, tol, at, seed)
+    _, jac = model.residuals_and_jacobian(at, obs, 1.0 if model.full_pose else 0.0)
+    _RANK_CACHE[key] = rank = analyse(jac, model.names, tol, candidates).rank
     return rank
 
 
-def _structural_rank(model: ErrorModel, candidates: list[int], tol: float, at: Array, seed: int) -> int:
+def _structural_observations(model: ErrorModel, seed: int) -> Observations:
+    """4N + 6 random poses (seeded) over the joint ranges (within +-pi), every marker seen in each."""
     rng = np.random.default_rng(seed)
     lo, hi = model.chain.lower, model.chain.upper
     lo, hi = np.maximum(lo, -np.pi), np.minimum(hi, np.pi)
     n_pose = 4 * model.chain.dof + 6
     q = rng.uniform(lo, hi, (n_pose, model.chain.dof))
     markers = list(model.markers)
-    obs = Observations(
+    return Observations(
         pose=np.repeat(np.arange(n_pose), len(markers)), q=np.repeat(q, len(markers), axis=0),
         marker=tuple(markers * n_pose), position=np.zeros((n_pose * len(markers), 3)),
         quaternion=np.tile([0.0, 0, 0, 1], (n_pose * len(markers), 1)) if model.full_pose else None,
     )
-    _, jac = model.residuals_and_jacobian(at, obs, 1.0 if model.full_pose else 0.0)
-    return analyse(jac, model.names, tol, candidates).rank
 
 
 @single_blas_thread
@@ -508,6 +523,7 @@ def calibrate(
     options: IdentifyOptions | None = None,
     model_factory: Callable[[Array], ErrorModel] | None = None,
     warm: CalibrationResult | None = None,
+    linearisation: dict[str, Array] | None = None,
 ) -> CalibrationResult:
     """Identify ``chain``'s real geometry, base and markers from ``observations``.
 
@@ -518,6 +534,13 @@ def calibrate(
     marker offsets (e.g. the previous, simpler model level). Its "before" fit is reused (it
     depends only on the nominal kinematics) and the after fit starts from its parameter values,
     matched by name: the same minimum in fewer iterations.
+
+    ``linearisation``: a dict that receives the fit's unweighted residuals ``r`` and Jacobian
+    ``jac`` (at least its fitted parameters' columns) at the result's ``x`` on all of
+    ``observations``, when the final fit
+    used all of them (no outlier left out) and evaluated them there anyway (its covariance);
+    left empty otherwise. The model selection scores each level with it instead of evaluating
+    the Jacobian again.
     """
     opts = options or IdentifyOptions()
     started = time.perf_counter()
@@ -545,17 +568,19 @@ def calibrate(
     frame_names = tuple(model.names[i] for i in frame_candidates)
     reuse = warm is not None and warm.before_candidates == frame_names and _same_start(warm.model, model)
     frame_kept: list[int] = []
+    before_shared: dict[bytes, tuple[Array, Array]] = {}  # the frame probe's evaluation at x0, for the before fit
     if frame_candidates and not reuse:
-        frame_probe = _Problem(model, obs, frame_candidates, x0, opts)
+        frame_probe = _Problem(model, obs, frame_candidates, x0, opts, before_shared)
         local = analyse(frame_probe.jacobian(x0[frame_candidates]), [model.names[i] for i in frame_candidates],
                         opts.tol)
         frame_kept = [frame_candidates[i] for i in local.kept]
         del frame_probe  # its Jacobian copies
-    before = _before_fit(model, obs, frame_kept, x0, opts, warm if reuse else None)
+    before = _before_fit(model, obs, frame_kept, x0, opts, warm if reuse else None, before_shared)
+    del before_shared
     prior_sigma = _prior_sigma(model, opts.priors)
     x_struct = _structure_point(model, before.x, prior_sigma)
     shared: dict[bytes, tuple[Array, Array]] = {}
-    probe = _Problem(model, obs, list(range(model.size)), x_struct, opts, shared)
+    probe = _Problem(model, obs, list(range(model.size)), x_struct, opts, shared, needed=candidates)
     ident = analyse(probe.jacobian(x_struct), model.names, opts.tol, candidates)
     del probe  # its weighted copy of the full Jacobian
     warnings: list[str] = []
@@ -568,14 +593,19 @@ def calibrate(
                 f"{obs.n_poses} poses identify only {ident.rank} of the {needed} identifiable parameters; "
                 f"measure at least {max(min_poses, 2 * min_poses)} well-spread poses"
             )
-        _check_motion(model, before.x, obs, opts)
+        if not reuse:  # a reused before fit passed this check in the level it came from
+            _check_motion(model, before.x, obs, opts)
     if ident.condition > opts.condition_warning:
         warnings.append(
             f"condition number {ident.condition:.3g}: the poses are poorly spread, some parameters are weakly "
             "determined (spread the joints over more of their range)"
         )
     active = list(ident.kept)
-    start = _warm_start(model, before.x, active, warm if warm is not None and _same_start(warm.model, model) else None)
+    # A warm fit that fitted only base and markers (a simpler level) starts no nearer than the
+    # before fit, which fitted those same parameters on these data: start from it instead.
+    richer = warm is not None and any(not p.name.startswith(("base.", "marker.")) for p in warm.parameters)
+    start = _warm_start(model, before.x, active, warm if warm is not None and richer and _same_start(warm.model, model)
+                        else None)
     after_problem = _Problem(model, obs, active, start, opts, shared if start is before.x else None, prior_sigma)
     after = _solve(after_problem, opts)
     if not after.success:
@@ -583,14 +613,24 @@ def calibrate(
     x = after.x
     plain = replace(opts, loss="linear")
     # Outliers, per pose: flag, fit again without them (plain loss), until no new pose is flagged.
-    outliers = _flag_outliers(model, x, obs, opts)
+    # Per-row errors by (parameters, rows): the outlier screen and the statistics ask for the same ones.
+    # The entry holds its rows, so no other object can take their id while it is kept.
+    row_errors: dict[tuple[bytes, int], tuple[Observations, tuple[Array, Array | None]]] = {}
+
+    def errors_at(at: Array, data: Observations) -> tuple[Array, Array | None]:
+        key = (at.tobytes(), id(data))
+        if key not in row_errors:
+            row_errors[key] = (data, _row_errors(model, at, data))
+        return row_errors[key][1]
+
+    outliers = _flag_outliers(model, x, obs, opts, errors_at(x, obs))
     rejected = np.zeros(obs.rows, dtype=bool)
     fit_set = obs
     for _ in range(3 if opts.refit_without_outliers else 0):
         if not np.any(outliers & ~rejected):
             break
         total = rejected | outliers
-        n_out = len(np.unique(obs.pose[total]))
+        n_out = len(distinct(obs.pose[total]))
         if n_out > opts.max_outlier_fraction * obs.n_poses:
             warnings.append(
                 f"{n_out} of {obs.n_poses} poses disagree with the model by more than {opts.outlier_sigma:g} x "
@@ -601,7 +641,7 @@ def calibrate(
         after_problem = _Problem(model, fit_set, active, x, plain, prior_sigma=prior_sigma)
         after = _solve(after_problem, plain)
         x = after.x
-        outliers = _flag_outliers(model, x, obs, opts)
+        outliers = _flag_outliers(model, x, obs, opts, errors_at(x, obs))
     if opts.refit_without_outliers:
         outliers = rejected
     # Noise: the residuals' sigma weighs the data against the priors (a few fixed-point steps).
@@ -633,6 +673,10 @@ def calibrate(
         after = _solve(after_problem, fit_opts)
         x = after.x
         cov, share = _posterior(after_problem, x[active])
+    if linearisation is not None and after_problem.obs is obs:
+        final = after_problem.shared.get(x.tobytes() + bytes([after_problem.joints]))
+        if final is not None:
+            linearisation["r"], linearisation["jac"] = final
     # Uncertainty.
     r = after_problem.data_residuals(x[active])
     dof = max(r.size - float(np.sum(share)), 1.0)
@@ -666,9 +710,9 @@ def calibrate(
     # Statistics, on the poses not flagged as outliers (validation screened the same way).
     val_outliers = np.zeros(0, dtype=bool)
     if validation is not None:
-        val_outliers = _flag_outliers(model, x, validation, opts)
-        if len(np.unique(validation.pose[val_outliers])) > opts.max_outlier_fraction * validation.n_poses:
-            warnings.append(f"{len(np.unique(validation.pose[val_outliers]))} of {validation.n_poses} validation "
+        val_outliers = _flag_outliers(model, x, validation, opts, errors_at(x, validation))
+        if len(distinct(validation.pose[val_outliers])) > opts.max_outlier_fraction * validation.n_poses:
+            warnings.append(f"{len(distinct(validation.pose[val_outliers]))} of {validation.n_poses} validation "
                             "poses disagree with the calibrated model: too many to be outliers, all kept")
             val_outliers = np.zeros(validation.rows, dtype=bool)
     statistics: dict[str, dict[str, ErrorStats]] = {}
@@ -678,8 +722,8 @@ def calibrate(
         {"validation": (validation, val_outliers)} if validation is not None else {})
     for label, (data, mask) in sets.items():
         data = data.subset(~mask) if np.any(mask) else data
-        e_before, a_before = _row_errors(model, before.x, data)
-        e_after, a_after = _row_errors(model, x, data)
+        e_before, a_before = errors_at(before.x, data)
+        e_after, a_after = errors_at(x, data)
         statistics[label] = {"before": error_stats(e_before), "after": error_stats(e_after)}
         if a_before is not None and a_after is not None:
             orientation[label] = {"before": error_stats(a_before), "after": error_stats(a_after)}
@@ -690,10 +734,10 @@ def calibrate(
             per_marker[m][f"{label}_after"] = error_stats(e_after[sel])
     if np.any(outliers):
         warnings.append(
-            f"{len(np.unique(obs.pose[outliers]))} calibration poses look like outliers (a marker > "
+            f"{len(distinct(obs.pose[outliers]))} calibration poses look like outliers (a marker > "
             f"{opts.outlier_sigma:g} x the typical error): left out of the fit and the statistics")
     if np.any(val_outliers):
-        warnings.append(f"{len(np.unique(validation.pose[val_outliers]))} validation poses look like "  # type: ignore[union-attr]
+        warnings.append(f"{len(distinct(validation.pose[val_outliers]))} validation poses look like "  # type: ignore[union-attr]
                         "outliers: left out of the validation statistics")
     if held:
         warnings.append(f"{len(held)} identifiable parameters were not determined by the data (most of their "
@@ -727,10 +771,10 @@ def _by_name(model: ErrorModel, x: Array, names: list[str], values: Array) -> Ar
 
 
 def _before_fit(model: ErrorModel, obs: Observations, frame_kept: list[int], x0: Array, opts: IdentifyOptions,
-                warm: CalibrationResult | None) -> Fit:
+                warm: CalibrationResult | None, shared: dict[bytes, tuple[Array, Array]] | None = None) -> Fit:
     """Base and markers fitted with the nominal kinematics (taken over from ``warm`` when given)."""
     if warm is None:
-        return _solve(_Problem(model, obs, frame_kept, x0, opts), opts)
+        return _solve(_Problem(model, obs, frame_kept, x0, opts, shared), opts)
     names = [n for n in warm.model.names if n.startswith(("base.", "marker."))]
     index = {n: i for i, n in enumerate(warm.model.names)}
     x = _by_name(model, x0, names, warm.x_before[[index[n] for n in names]])
