@@ -6,10 +6,11 @@ are tool points (or full tool poses) the calibrated robot reaches at random join
 its limits, written as a CSV with or without joint seed columns (the true joints + 0.05 rad).
 Each row runs ``calsvc compensate`` in a fresh process and reports:
 
-- seconds: wall time of the whole process (start-up, reading, solving, writing), best of 3 after
-  one untimed run, with compiled bytecode as an installed package has it (benchmarks/installed.py);
+- seconds: wall time of the whole process (start-up, reading, solving, writing), best of 7 after
+  one untimed run (this shared machine runs for seconds at a time about 1.4x slower: a best of 3
+  could catch one size in each mode), with compiled bytecode as an installed package has it (benchmarks/installed.py);
 - ratio: seconds / seconds of the 10-target run of the same kind (goal: <= 2 at 10,000);
-- CPU s, ratio: the same in CPU time (user + system of the process, best of 3): steadier than
+- CPU s, ratio: the same in CPU time (user + system of the process, best of 7): steadier than
   wall time when the machine is shared;
 - converged: fraction of targets the solver reports as reached;
 - max err: the largest distance, over converged targets, between the target and where pinocchio's
@@ -131,7 +132,7 @@ def run(d: Path, ref: Reference, q_true: np.ndarray, n: int, seeded: bool, full:
             "max_err": float(err[ok].max()) if ok.any() else np.nan}
 
 
-REPEATS = 3
+REPEATS = 7
 
 
 def main_() -> None:

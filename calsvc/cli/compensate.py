@@ -350,7 +350,11 @@ def write_targets(path: Path, ids: list[str], q: np.ndarray, targets: np.ndarray
     csv.writer(quoted, lineterminator="\n").writerows([[i] for i in ids])  # ids with commas or quotes
     fields = quoted.getvalue().split("\n")
     fmt = "%s," + ",".join(["%.12g"] * len(numbers[0])) + ",%d\r\n" if numbers else ""
+    values: list[Any] = []
+    for ident, row, ok in zip(fields, numbers, converged, strict=False):
+        values.append(ident)
+        values.extend(row)
+        values.append(bool(ok))
     with path.open("w", newline="") as fh:
         fh.write(",".join(header) + "\r\n")
-        fh.write("".join(fmt % (ident, *row, bool(ok)) for ident, row, ok in zip(fields, numbers, converged,
-                                                                                   strict=False)))
+        fh.write((fmt * len(numbers)) % tuple(values))  # one formatting call for the whole table

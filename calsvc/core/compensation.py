@@ -202,9 +202,11 @@ def corrected_joints(model: CompensationModel, targets: Array, seeds: Array | No
     else:
         own = seed_starts(model.nominal, model.tool, t, own, lower, upper)
     res = _solve(model.real_kinematics(), model.calibrated, t, own, shared, near=closed is not None)
-    q = model.commands_for(res.q)
-    reached = model.real_tools(q)
-    residual = np.linalg.norm(reached[:, :3, 3] - _position(t), axis=1)
+    if model.deflection is None:  # the solver's last evaluation was the real robot at these joints
+        q, residual = res.q, res.position_error
+    else:
+        q = model.commands_for(res.q)
+        residual = np.linalg.norm(model.real_tools(q)[:, :3, 3] - _position(t), axis=1)
     # The command for a deflecting joint differs from the IK solution: it too must be in range.
     ok = res.converged & model.calibrated.within_limits(q)
     return Compensated(q, t, residual, ok, res.seed_index, closed is not None)
