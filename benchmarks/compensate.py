@@ -7,8 +7,9 @@ its limits, written as a CSV with or without joint seed columns (the true joints
 Each row runs ``calsvc compensate`` in a fresh process and reports:
 
 - seconds: wall time of the whole process (start-up, reading, solving, writing), best of 7 after
-  one untimed run (this shared machine runs for seconds at a time about 1.4x slower: a best of 3
-  could catch one size in each mode), with compiled bytecode as an installed package has it (benchmarks/installed.py);
+  one untimed run, the sizes of a kind timed in turn within each repeat (this shared machine runs
+  for seconds at a time about 1.4x slower; timed one size after the other, a best of 3 could
+  catch the sizes in different spells), with compiled bytecode as an installed package has it (benchmarks/installed.py);
 - ratio: seconds / seconds of the 10-target run of the same kind (goal: <= 2 at 10,000);
 - CPU s, ratio: the same in CPU time (user + system of the process, best of 7): steadier than
   wall time when the machine is shared;
@@ -106,30 +107,39 @@ def write_targets(path: Path, poses: np.ndarray, seeds: np.ndarray | None, full:
             w.writerow(row)
 
 
-def run(d: Path, ref: Reference, q_true: np.ndarray, n: int, seeded: bool, full: bool) -> dict[str, float]:
-    poses = ref.tool(q_true[:n])
-    targets, out = d / f"t{n}{seeded}{full}.csv", d / f"o{n}{seeded}{full}.csv"
-    write_targets(targets, poses, q_true[:n] + 0.05 if seeded else None, full)
-    cmd = [*CALSVC, "compensate", "--model", str(d / "model"), "--targets", str(targets), "--out", str(out), "--json"]
+def run(d: Path, ref: Reference, q_true: np.ndarray, sizes: list[int], seeded: bool, full: bool
+        ) -> list[dict[str, float]]:
+    """Every size of one kind, timed interleaved (size by size within each repeat, so that a slow
+    spell of the machine falls on all of them), best of REPEATS."""
     env = installed_env(d / "pycache")
-    warm(cmd, env)
-    seconds = cpu = float("inf")
+    runs = []
+    for n in sizes:
+        poses = ref.tool(q_true[:n])
+        targets, out = d / f"t{n}{seeded}{full}.csv", d / f"o{n}{seeded}{full}.csv"
+        write_targets(targets, poses, q_true[:n] + 0.05 if seeded else None, full)
+        cmd = [*CALSVC, "compensate", "--model", str(d / "model"), "--targets", str(targets), "--out", str(out),
+               "--json"]
+        warm(cmd, env)
+        runs.append({"cmd": cmd, "out": out, "poses": poses, "seconds": float("inf"), "cpu": float("inf")})
     for _ in range(REPEATS):  # best of a few: the machine may be shared
-        before = resource.getrusage(resource.RUSAGE_CHILDREN)
-        started = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-        seconds = min(seconds, time.perf_counter() - started)
-        after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        cpu = min(cpu, after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
-        if proc.returncode not in (0, 1):
-            raise SystemExit(proc.stderr)
-    rows = list(csv.DictReader(out.read_text().splitlines()))
-    q = np.array([[float(r[f"q{i + 1}"]) for i in range(q_true.shape[1])] for r in rows])
-    ok = np.array([r["converged"] == "1" for r in rows])
-    reached = ref.tool(q)
-    err = np.linalg.norm(reached[:, :3, 3] - poses[:, :3, 3], axis=1)
-    return {"seconds": seconds, "cpu": cpu, "converged": float(ok.mean()),
-            "max_err": float(err[ok].max()) if ok.any() else np.nan}
+        for r in runs:
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            started = time.perf_counter()
+            proc = subprocess.run(r["cmd"], capture_output=True, text=True, env=env)
+            r["seconds"] = min(r["seconds"], time.perf_counter() - started)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            r["cpu"] = min(r["cpu"], after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+            if proc.returncode not in (0, 1):
+                raise SystemExit(proc.stderr)
+    results = []
+    for r in runs:
+        rows = list(csv.DictReader(r["out"].read_text().splitlines()))
+        q = np.array([[float(row[f"q{i + 1}"]) for i in range(q_true.shape[1])] for row in rows])
+        ok = np.array([row["converged"] == "1" for row in rows])
+        err = np.linalg.norm(ref.tool(q)[:, :3, 3] - r["poses"][:, :3, 3], axis=1)
+        results.append({"seconds": r["seconds"], "cpu": r["cpu"], "converged": float(ok.mean()),
+                        "max_err": float(err[ok].max()) if ok.any() else np.nan})
+    return results
 
 
 REPEATS = 7
@@ -151,11 +161,10 @@ def main_() -> None:
               f"{'max err um':>11}")
         for full in (False, True):
             for seeded in (True, False):
-                base: dict[str, float] = {}
                 kind = ("pose" if full else "position") + (" seeded" if seeded else "")
-                for n in sizes:
-                    r = run(d, ref, q_true, n, seeded, full)
-                    base = base or r
+                results = run(d, ref, q_true, sizes, seeded, full)
+                base = results[0]
+                for n, r in zip(sizes, results, strict=True):
                     print(f"{n:>8} {kind:>14} {r['seconds']:>8.2f} {r['seconds'] / base['seconds']:>6.2f} "
                           f"{r['cpu']:>6.2f} {r['cpu'] / base['cpu']:>6.2f} "
                           f"{r['converged']:>10.4f} {r['max_err'] * 1e6:>11.3f}", flush=True)

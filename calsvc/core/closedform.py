@@ -89,12 +89,13 @@ def solutions(structure: Arm, targets: Array, slack: float = 0.0) -> Array:
     stretched (folded) arm instead of NaN, the start to take for a real arm slightly unlike its
     ideal one."""
     p = _Problem(structure, np.asarray(targets, dtype=float), slack)
-    out = np.full((p.n, 8, 6), np.nan)
+    out = np.empty((8, 6, p.n))  # component-major: contiguous rows of P, returned as a (P, 8, 6) view
     for i1, q1 in enumerate(p.shoulder()):
         for i3, (q2, q3, t6, tx) in enumerate(p.arm(q1)):
             for iw, (q4, q5, q6) in enumerate(p.wrist(t6, tx)):
-                out[:, i1 + 2 * i3 + 4 * iw] = np.stack([q1, q2, q3, q4, q5, q6], axis=1)
-    return out
+                out[i1 + 2 * i3 + 4 * iw] = (q1, q2, q3, q4, q5, q6)
+    result: Array = out.transpose(2, 0, 1)
+    return result
 
 
 def solution_near(structure: Arm, targets: Array, reference: Array, slack: float = 0.0) -> Array:
@@ -186,30 +187,35 @@ def nearest_within(solved: Array, reference: Array, lower: Array, upper: Array) 
 def ordered_within(solved: Array, reference: Array, lower: Array, upper: Array) -> Array:
     """The solutions (P, K, N) within the limits (joints shifted by 2 pi multiples where that brings
     them in), nearest ``reference`` ((N,) or (P, N)) first; NaN rows after the last."""
+    sv = np.asarray(solved, dtype=float).transpose(1, 2, 0)  # (K, N, P): a free view of solutions' layout
     ref = np.asarray(reference, dtype=float)
-    ref = ref[:, None, :] if ref.ndim == 2 else ref
-    shifted = _shift_into(solved, ref, lower, upper)
-    inside = np.all((shifted >= lower) & (shifted <= upper), axis=2)
-    dist = np.where(inside, np.sum((shifted - ref) ** 2, axis=2), np.inf)
-    order = np.argsort(dist, axis=1, kind="stable")
-    out: Array = np.take_along_axis(shifted, order[:, :, None], axis=1)
-    out[~np.isfinite(np.take_along_axis(dist, order, axis=1))] = np.nan
-    return out
+    ref = ref[:, None] if ref.ndim == 1 else ref.T  # (N, 1) or (N, P)
+    lo, hi = lower[:, None], upper[:, None]
+    shifted = _shift_into(sv, ref, lo, hi)
+    inside = np.all((shifted >= lo) & (shifted <= hi), axis=1)  # (K, P)
+    dist = np.where(inside, np.sum((shifted - ref) ** 2, axis=1), np.inf)
+    order = np.argsort(dist, axis=0, kind="stable")
+    out = np.take_along_axis(shifted, order[:, None, :], axis=0)
+    missing = ~np.isfinite(np.take_along_axis(dist, order, axis=0))  # (K, P)
+    out = np.where(missing[:, None, :], np.nan, out)
+    result: Array = out.transpose(2, 0, 1)
+    return result
 
 
 def _shift_into(q: Array, reference: Array, lower: Array, upper: Array) -> Array:
-    """Each angle of a joint with more than (-pi, pi] of range moved by a multiple of 2 pi to the
-    value nearest ``reference`` inside the limits where there is one."""
+    """Joint angles (K, N, P) of joints with more than (-pi, pi] of range moved by multiples of 2 pi
+    to the value nearest ``reference`` ((N, 1) or (N, P)) inside ``lower``/``upper`` ((N, 1))
+    where there is one."""
     out = q.copy()
-    wide = np.flatnonzero((lower < -np.pi) | (upper > np.pi))
+    wide = np.flatnonzero((lower[:, 0] < -np.pi) | (upper[:, 0] > np.pi))
     if wide.size == 0:
         return out
-    lo, hi, ref = lower[wide], upper[wide], reference[..., wide]
-    near = q[..., wide] + 2 * np.pi * np.round((ref - q[..., wide]) / (2 * np.pi))
+    lo, hi, ref = lower[wide], upper[wide], reference[wide]
+    near = q[:, wide] + 2 * np.pi * np.round((ref - q[:, wide]) / (2 * np.pi))
     for step in (-1.0, 1.0):  # the nearest may be just outside while a neighbour turn is inside
         other = near + step * 2 * np.pi
         near = np.where(((near < lo) | (near > hi)) & (other >= lo) & (other <= hi), other, near)
-    out[..., wide] = near
+    out[:, wide] = near
     return out
 
 
