@@ -110,3 +110,18 @@ def test_the_structural_rank_cache_tells_compliant_models_apart_by_their_torques
     _RANK_CACHE.clear()
     model = CyclicErrorModel(chain, ["smr"], torques=GravityTorques(chain))
     assert structural_rank(model, list(range(model.size)), 1e-6) == 47  # computed afresh: the same
+
+
+def test_the_structural_rank_cache_tells_models_apart_by_their_nominal_marker() -> None:
+    """A marker on the flange axis leaves the last joint's rotation unseen; one off the axis does
+    not: a rank cached for one must not be returned for the other (the cache once keyed on the
+    marker's name and fitted offset only, so the order tests ran in changed a rank)."""
+    from calsvc.core.identify import _RANK_CACHE, structural_rank
+
+    chain = robots.load("irb2000")
+    on_axis = ErrorModel(chain, ["smr"])
+    off_axis = ErrorModel(chain, ["smr"], marker0={"smr": np.array([0.03, -0.02, 0.08])})
+    first = [structural_rank(m, list(range(m.size)), 1e-6) for m in (off_axis, on_axis)]
+    _RANK_CACHE.clear()
+    fresh = [structural_rank(m, list(range(m.size)), 1e-6) for m in (on_axis, off_axis)][::-1]
+    assert first == fresh and first[0] > first[1]

@@ -73,7 +73,8 @@ def text_of(driver: Any, element_id: str) -> str:
 def attribute_of(driver: Any, element_id: str, name: str) -> str:
     from selenium.webdriver.common.by import By
 
-    return str(live_read(lambda: driver.find_element(By.ID, element_id).get_attribute(name)))
+    value = live_read(lambda: driver.find_element(By.ID, element_id).get_attribute(name))
+    return "" if value is None else str(value)  # not set yet: empty, as the callers' `or 0` expects
 
 
 def foreign_requests(driver: Any, origin: str) -> list[str]:

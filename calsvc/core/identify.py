@@ -479,14 +479,17 @@ def structural_rank(
 ) -> int:
     """The rank a generous random pose set reaches: what the data should be able to identify.
 
-    Cached on everything it depends on (geometry, markers rounded to 0.1 mm, candidates, tolerance,
-    and the model's joint-output terms at those poses: a compliant model's gravity torques).
+    Cached on everything it depends on (geometry, the base and markers (their nominal poses and
+    offsets) rounded to 0.1 mm, candidates, tolerance, and the model's joint-output terms at those
+    poses: a compliant model's gravity torques).
     """
     at = np.zeros(model.size) if x is None else x
     obs = _structural_observations(model, seed)
+    marker0 = [np.asarray(model.marker0.get(m, np.zeros(3)), dtype=float).ravel() for m in model.markers]
     parts = [np.concatenate([j.placement.ravel() for j in model.chain.joints]), model.chain.tip.ravel(),
              np.round(at[6 + 6 * model.chain.dof:], 4), np.array(candidates, dtype=float),
-             np.array([tol, seed, float(model.full_pose)])]
+             np.array([tol, seed, float(model.full_pose)]), np.round(model.base0.ravel(), 4),
+             *(np.round(m0, 4) for m0 in marker0)]
     key = (b"".join(p.tobytes() for p in parts) + "\0".join([type(model).__name__, *model.markers]).encode()
            + model.terms_key(obs.q))
     if key in _RANK_CACHE:
