@@ -100,3 +100,31 @@ def test_bad_inputs_are_one_line_errors(identified: tuple[World, Path], tmp_path
     code = main(["compensate", "--model", str(d / "model"), "--targets", str(tmp_path / "mm.csv"),
                  "--tcp", "1,2", "--out", str(tmp_path / "o.csv")])
     assert code == 2 and "--tcp" in capsys.readouterr().err
+
+
+def test_a_plain_targets_table_reads_the_same_by_either_reader_and_a_bad_row_is_named(tmp_path: Path) -> None:
+    """The common table goes through numpy's parser, anything else field by field: the same columns,
+    and a row of another width, a blank field or a non-finite value is still named by its line."""
+    from calsvc.cli.compensate import read_numeric_table
+    from calsvc.io.observations import InputError
+
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=(50, 7))
+    plain = "id,x,y,z,q1,q2,q3,q4\n" + "".join(f"t{i}," + ",".join(repr(float(v)) for v in row) + "\n"
+                                              for i, row in enumerate(values))
+    (tmp_path / "plain.csv").write_text(plain)
+    (tmp_path / "quoted.csv").write_text(plain.replace("t7,", '"t7",'))  # quotes: the field-by-field reader
+    head_a, a = read_numeric_table(tmp_path / "plain.csv", ["x", "y", "z"], text_columns=("id",))
+    head_b, b = read_numeric_table(tmp_path / "quoted.csv", ["x", "y", "z"], text_columns=("id",))
+    assert head_a == head_b and a["id"] == b["id"] == [f"t{i}" for i in range(50)]
+    for col in head_a[1:]:
+        assert np.array_equal(a[col], b[col])
+    assert np.array_equal(np.column_stack([a[c] for c in head_a[1:]]), values)
+    lines = plain.splitlines()
+    for bad, message in ((lines[5] + ",9", ":6: 9 fields, the header has 8"), (lines[5].replace(",", ",,", 1)[:-1],
+                         ":6: 9 fields"), ("t4,1,2,,4,5,6,7", ":6: column 'z' is ''"),
+                         ("t4,1,2,inf,4,5,6,7", ":6: column 'z' is 'inf', values must be finite")):
+        broken = "\n".join(lines[:5] + [bad] + lines[6:]) + "\n"
+        (tmp_path / "bad.csv").write_text(broken)
+        with pytest.raises(InputError, match=message):
+            read_numeric_table(tmp_path / "bad.csv", ["x", "y", "z"], text_columns=("id",))

@@ -88,14 +88,17 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a CSV text file (not UTF-8)") from None
     lines = text.splitlines()
-    # Without quotes a CSV line is its comma-separated fields: str.split is ~4x csv.reader.
-    rows = [line.split(",") for line in lines] if '"' not in text else list(csv.reader(lines))
-    if not rows:
+    if not lines:
         raise InputError(f"{path}:1: empty file; expected a header with {','.join(required)}")
-    head = [c.strip() for c in rows[0]]
+    head = [c.strip() for c in next(csv.reader(lines[:1]), [])]
     missing = [c for c in required if c not in head]
     if missing:
         raise InputError(f"{path}:1: missing column(s) {','.join(missing)}; need {','.join(required)}")
+    fast = _plain_table(lines, text, head, text_columns, numeric)
+    if fast is not None:
+        return head, fast
+    # Without quotes a CSV line is its comma-separated fields: str.split is ~4x csv.reader.
+    rows = [line.split(",") for line in lines] if '"' not in text else list(csv.reader(lines))
     body: list[list[str]] = []
     linenos: list[int] = []
     width = len(head)
@@ -127,6 +130,31 @@ def read_numeric_table(path: Path, required: list[str], text_columns: tuple[str,
             raise InputError(f"{path}:{linenos[int(bad[0])]}: column '{col}' is '{raw}', {what}")
         columns[col] = values
     return head, columns
+
+
+def _plain_table(lines: list[str], text: str, head: list[str], text_columns: tuple[str, ...],
+                 numeric: Callable[[str], bool] | None) -> dict[str, Any] | None:
+    """The columns of the common table, read by numpy's C parser (a third of the time): no quotes,
+    no blank line, text only in the first column, every number finite. None for anything else:
+    the field-by-field reading then finds and names the problem (or reads what this does not)."""
+    if '"' in text or len(lines) < 2 or not all(line.strip() for line in lines[1:]):
+        return None
+    texts = [k for k, col in enumerate(head) if col in text_columns or (numeric is not None and not numeric(col))]
+    if texts not in ([], [0]) or len(head) == len(texts):
+        return None
+    if not all(line.count(",") == len(head) - 1 for line in lines[1:]):  # a row of another width
+        return None
+    numbers = list(range(len(texts), len(head)))
+    try:
+        data = np.loadtxt(lines[1:], delimiter=",", usecols=numbers, comments=None, ndmin=2, dtype=float)
+    except ValueError:
+        return None
+    if data.shape != (len(lines) - 1, len(numbers)) or not np.isfinite(data).all():
+        return None
+    columns: dict[str, Any] = {head[k]: data[:, i].copy() for i, k in enumerate(numbers)}
+    if texts:
+        columns[head[0]] = [line.split(",", 1)[0].strip() for line in lines[1:]]
+    return columns
 
 
 def _number(text: str) -> float:

@@ -555,7 +555,10 @@ def _multistart(kinematics: Kinematics, t: Array, shared: Array, lower: Array, u
     # batch, at most ``pairs`` rows, keeping per target the first start that converges (or the best).
     k = 0
     while todo.size and k < len(rest):
-        group = max(1, min(len(rest) - k, pairs // max(todo.size, 1), per_round))
+        # A few targets left: all the remaining starts at once (one short batch instead of several
+        # rounds, each as long as its slowest row).
+        per = len(rest) - k if todo.size * (len(rest) - k) <= ALL_AT_ONCE else per_round
+        group = max(1, min(len(rest) - k, pairs // max(todo.size, 1), per))
         starts = rest[k:k + group]
         rep_t = np.repeat(todo, group)
         sub = solve_batch(kinematics, t[rep_t], np.tile(starts, (todo.size, 1)), lower, upper,
@@ -616,6 +619,10 @@ NEAR_SCALE = 0.25
 """Metres per radian when comparing pose targets for nearness (half the solver's weight: a start
 whose position is near converges more often than one whose orientation is; measured on 10,000
 IRB120 poses)."""
+
+ALL_AT_ONCE = 1024
+"""(target, start) rows below which the shared starts left are tried in one batch, not per_round
+at a time."""
 
 POOL = 2048
 """At most this many solved targets are searched for a target's nearest neighbours."""
