@@ -153,13 +153,15 @@ def test_node_loss_mid_sequence_is_a_device_fault_within_the_consumer_time(
     world.move_joints(poses[3])
     emulator.kill_node(4)
     killed = time.monotonic()
-    with pytest.raises(DeviceFault, match=r"node 4 \(joint 3\): heartbeat lost") as info:
+    # Whichever supervision sees it first (both limits are 100 ms): the missing heartbeat or the
+    # missing position PDOs.
+    with pytest.raises(DeviceFault, match=r"node 4 \(joint 3\): (heartbeat lost|no valid TPDO1)") as info:
         while time.monotonic() - killed < 1.0:
             driver.read_joints()
     detected = time.monotonic() - killed
     # Consumer time, plus at most one heartbeat that was already on its way and one poll period.
     assert detected <= (CONSUMER_MS + HB_MS + CONSUMER_MS / 4) / 1e3 + 0.03, detected
-    assert "consumer time 100 ms" in str(info.value)
+    assert "consumer time 100 ms" in str(info.value) or "limit 100 ms" in str(info.value)
     status = driver.status()
     assert status.state == "fault" and "node 4 (joint 3)" in status.message
     # The node powers up again: the supervisor sees its boot-up, reconfigures it, and readings resume.

@@ -94,6 +94,7 @@ class UREmulator:
         }
         self.frequency, self.state_frequency = frequency, state_frequency
         self.factory_fraction, self.factory_noise = factory_fraction, factory_noise
+        self._knobs = threading.Lock()
         self.drop_rate, self.corrupt_rate, self.silent, self.delay = drop_rate, corrupt_rate, silent, delay
         self.version, self.model, self.serial = version, model, serial
         self.seed = world.config.seed if seed is None else seed
@@ -144,6 +145,16 @@ class UREmulator:
             server.reset_connections()
 
     # --- fault knobs --------------------------------------------------------------------------
+    @property
+    def silent(self) -> bool:
+        """Accept connections and requests but send nothing."""
+        return self._silent
+
+    @silent.setter
+    def silent(self, value: bool) -> None:
+        with self._knobs:  # waits for a data package being sent
+            self._silent = bool(value)
+
     def protective_stop(self) -> None:
         """Stop the robot as its safety system would: motion aborted, safety mode PROTECTIVE_STOP."""
         self.controller.protective_stop()
@@ -253,17 +264,20 @@ class UREmulator:
                     (q - prev_q) / (now - prev_t) if prev_q is not None and now > prev_t else np.zeros_like(q)
                 )
                 prev_q, prev_t = q, now
-                if self.silent or self._drop():
-                    continue
-                values = self.outputs(qd)
-                for recipe_id in server.output_recipes:
-                    packet = server.data_package(recipe_id, values)
-                    if self.corrupt_rate > 0 and self.random.random() < self.corrupt_rate:
-                        size = int.from_bytes(packet[:2], "big")
-                        packet = (size - 1).to_bytes(2, "big") + packet[2:]
-                    _, writable, _ = select.select([], [conn], [], 0)
-                    if writable:  # a real-time controller never waits for a slow client
-                        conn.sendall(packet)
+                # Checked and sent under the knob lock: once `silent = True` has returned, no data
+                # package computed before it can still go out (a test's read would get it).
+                with self._knobs:
+                    if self.silent or self._drop():
+                        continue
+                    values = self.outputs(qd)
+                    for recipe_id in server.output_recipes:
+                        packet = server.data_package(recipe_id, values)
+                        if self.corrupt_rate > 0 and self.random.random() < self.corrupt_rate:
+                            size = int.from_bytes(packet[:2], "big")
+                            packet = (size - 1).to_bytes(2, "big") + packet[2:]
+                        _, writable, _ = select.select([], [conn], [], 0)
+                        if writable:  # a real-time controller never waits for a slow client
+                            conn.sendall(packet)
 
     def _rtde_request(
         self, conn: socket.socket, server: rtde.RTDEServer, msg: rtde.Message, started: bool, period: float
